@@ -1,0 +1,225 @@
+"""Static env configuration, traced env parameters, scenarios and curriculum (DESIGN.md §2.7).
+
+`EnvConfig` holds what fixes array shapes or program structure (Python values,
+hashable). `EnvParams` holds everything a sweep or a curriculum changes; it is a
+pytree of arrays, so levels and grid points share one compiled program and can be
+vmapped over.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+SCENARIOS = ("pursuit", "spheres_paper", "spheres", "cylinders", "mixed", "dynamic")
+EVADERS = ("flee", "advantage", "straight", "circle", "random")
+PAPER_SPHERES = 5
+# Curriculum levels (n_obstacles, speed_scale) in the `mixed` scenario (paper §4.2).
+CURRICULUM = ((2, 0.6), (4, 0.8), (8, 1.0), (12, 1.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static settings: obstacle slots, sub-steps, scenario layout and evader kind."""
+
+    scenario: str = "pursuit"
+    evader: str = "flee"
+    max_obstacles: int = 16
+    substeps: int = 4
+    evader_every: int = 1
+    evader_hold: int = 5
+
+    @property
+    def has_obstacles(self) -> bool:
+        return self.scenario != "pursuit" and self.max_obstacles > 0
+
+
+@struct.dataclass
+class EnvParams:
+    """Traced parameters (SI units). Defaults follow DESIGN.md §2."""
+
+    dt: jax.Array
+    n_obstacles: jax.Array
+    speed_scale: jax.Array
+    max_steps: jax.Array
+    d_safe: jax.Array
+    d_success: jax.Array
+    z_floor: jax.Array
+    z_ceiling: jax.Array
+    h_alt: jax.Array
+    sensing_range: jax.Array
+    v_min: jax.Array
+    v_max_pursuer: jax.Array
+    v_max_evader: jax.Array
+    nx_lo: jax.Array
+    nx_hi: jax.Array
+    nz_lo: jax.Array
+    nz_hi: jax.Array
+    mu_max: jax.Array
+    evader_z_lo: jax.Array
+    evader_z_hi: jax.Array
+    paper_radius: jax.Array
+    sphere_radius_lo: jax.Array
+    sphere_radius_hi: jax.Array
+    cylinder_radius_lo: jax.Array
+    cylinder_radius_hi: jax.Array
+    cylinder_top_lo: jax.Array
+    cylinder_top_hi: jax.Array
+    obstacle_speed_lo: jax.Array
+    obstacle_speed_hi: jax.Array
+    w_dist: jax.Array
+    w_angle: jax.Array
+    w_bound: jax.Array
+    success_bonus: jax.Array
+    crash_penalty: jax.Array
+
+
+DEFAULTS: dict[str, float] = {
+    "dt": 1.0,
+    "n_obstacles": 0,
+    "speed_scale": 1.0,
+    "max_steps": 200,
+    "d_safe": 1000.0,
+    "d_success": 300.0,
+    "z_floor": 1000.0,
+    "z_ceiling": 12000.0,
+    "h_alt": 500.0,
+    "sensing_range": 6000.0,
+    "v_min": 50.0,
+    "v_max_pursuer": 400.0,
+    "v_max_evader": 200.0,
+    "nx_lo": -1.0,
+    "nx_hi": 2.0,
+    "nz_lo": 0.0,
+    "nz_hi": 8.0,
+    "mu_max": math.acos(1.0 / 8.0),
+    "evader_z_lo": 1400.0,
+    "evader_z_hi": 11600.0,
+    "paper_radius": 500.0,
+    "sphere_radius_lo": 400.0,
+    "sphere_radius_hi": 800.0,
+    "cylinder_radius_lo": 300.0,
+    "cylinder_radius_hi": 700.0,
+    "cylinder_top_lo": 4000.0,
+    "cylinder_top_hi": 12000.0,
+    "obstacle_speed_lo": 30.0,
+    "obstacle_speed_hi": 80.0,
+    "w_dist": 1.0,
+    "w_angle": 0.5,
+    "w_bound": 1.0,
+    "success_bonus": 100.0,
+    "crash_penalty": -250.0,
+}
+_INT_FIELDS = ("n_obstacles", "max_steps")
+_POSITIVE = (
+    "dt", "speed_scale", "max_steps", "d_safe", "d_success", "h_alt", "sensing_range", "v_min",
+    "v_max_pursuer", "v_max_evader", "mu_max", "paper_radius", "sphere_radius_lo",
+    "sphere_radius_hi", "cylinder_radius_lo", "cylinder_radius_hi", "cylinder_top_lo",
+    "cylinder_top_hi",
+)  # fmt: skip
+_ORDERED = (
+    ("nx_lo", "nx_hi"), ("nz_lo", "nz_hi"), ("z_floor", "z_ceiling"), ("v_min", "v_max_evader"),
+    ("v_min", "v_max_pursuer"), ("sphere_radius_lo", "sphere_radius_hi"),
+    ("cylinder_radius_lo", "cylinder_radius_hi"), ("cylinder_top_lo", "cylinder_top_hi"),
+    ("obstacle_speed_lo", "obstacle_speed_hi"), ("evader_z_lo", "evader_z_hi"),
+)  # fmt: skip
+# Scenario presets: overrides of DEFAULTS.
+SCENARIO_DEFAULTS: dict[str, dict[str, float]] = {
+    "pursuit": {"n_obstacles": 0},
+    "spheres_paper": {"n_obstacles": PAPER_SPHERES},
+    "spheres": {"n_obstacles": 8},
+    "cylinders": {"n_obstacles": 8},
+    "mixed": {"n_obstacles": 8},
+    "dynamic": {"n_obstacles": 8},
+}
+
+
+def suggest(name: str, allowed) -> str:
+    """' (did you mean X?)' for the closest allowed name, or ''."""
+    close = difflib.get_close_matches(name, list(allowed), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _check_choice(key: str, value: str, allowed) -> None:
+    if value not in allowed:
+        raise ValueError(
+            f"{key}={value!r} is not one of {', '.join(allowed)}{suggest(str(value), allowed)}"
+        )
+
+
+def validate_config(cfg: EnvConfig) -> None:
+    """Raise ValueError naming the setting when `cfg` is out of range."""
+    _check_choice("scenario", cfg.scenario, SCENARIOS)
+    _check_choice("evader", cfg.evader, EVADERS)
+    for key, lo in (("max_obstacles", 0), ("substeps", 1), ("evader_every", 1), ("evader_hold", 1)):
+        value = getattr(cfg, key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+            raise ValueError(f"{key}={value!r} must be an integer >= {lo}")
+
+
+def validate_params(cfg: EnvConfig, values: dict[str, float]) -> None:
+    """Raise ValueError naming the parameter when a value is out of its allowed range."""
+    for key in _POSITIVE:
+        if not values[key] > 0:
+            raise ValueError(f"{key}={values[key]!r} must be > 0")
+    for lo, hi in _ORDERED:
+        if not values[lo] <= values[hi]:
+            raise ValueError(f"{lo}={values[lo]!r} must be <= {hi}={values[hi]!r}")
+    for key in _INT_FIELDS:
+        if float(values[key]) != int(values[key]):
+            raise ValueError(f"{key}={values[key]!r} must be an integer")
+    limit = min(cfg.max_obstacles, PAPER_SPHERES) if cfg.scenario == "spheres_paper" else (
+        cfg.max_obstacles
+    )
+    if cfg.scenario == "pursuit":
+        limit = 0
+    if not 0 <= values["n_obstacles"] <= limit:
+        raise ValueError(
+            f"n_obstacles={values['n_obstacles']!r} must be in [0, {limit}] for scenario "
+            f"{cfg.scenario!r} with max_obstacles={cfg.max_obstacles}"
+        )
+    if not 0 < values["mu_max"] < math.pi / 2:
+        raise ValueError(f"mu_max={values['mu_max']!r} must be in (0, pi/2)")
+    if values["obstacle_speed_lo"] < 0:
+        raise ValueError(f"obstacle_speed_lo={values['obstacle_speed_lo']!r} must be >= 0")
+    if values["crash_penalty"] > 0:
+        raise ValueError(f"crash_penalty={values['crash_penalty']!r} must be <= 0")
+
+
+def make_params(cfg: EnvConfig, **overrides: float) -> EnvParams:
+    """Validated EnvParams for `cfg`: DEFAULTS, then the scenario preset, then overrides."""
+    validate_config(cfg)
+    unknown = [k for k in overrides if k not in DEFAULTS]
+    if unknown:
+        k = unknown[0]
+        raise ValueError(f"unknown env parameter {k!r}{suggest(k, DEFAULTS)}")
+    values = {**DEFAULTS, **SCENARIO_DEFAULTS[cfg.scenario], **overrides}
+    for key, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{key}={value!r} must be a number")
+    validate_params(cfg, values)
+    fields = {
+        k: jnp.asarray(v, jnp.int32 if k in _INT_FIELDS else jnp.float32)
+        for k, v in values.items()
+    }
+    return EnvParams(**fields)
+
+
+def curriculum_params(params: EnvParams, level: int) -> EnvParams:
+    """`params` at curriculum level `level` (0-based) of CURRICULUM."""
+    if not 0 <= level < len(CURRICULUM):
+        raise ValueError(f"curriculum level={level!r} must be in [0, {len(CURRICULUM) - 1}]")
+    n, scale = CURRICULUM[level]
+    return params.replace(
+        n_obstacles=jnp.asarray(n, jnp.int32), speed_scale=jnp.asarray(scale, jnp.float32)
+    )
+
+
+def stack_params(items: list[EnvParams]) -> EnvParams:
+    """Stack several EnvParams along a new leading axis (for vmap over levels or a grid)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
