@@ -1,0 +1,1 @@
+"""MSMAR-RL learners, discriminator, recovery policy, training and evaluation."""

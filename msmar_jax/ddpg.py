@@ -1,0 +1,177 @@
+"""DDPG (DESIGN.md §3.1): networks' params with Polyak targets, Adam with global-norm
+clipping, importable pure losses, and one update step. Shapes are static config
+(`DDPGConfig`); what a sweep changes is the traced `Hyper` pytree."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from msmar_jax.networks import Actor, Critic
+
+Metrics = dict[str, jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class DDPGConfig:
+    """Static DDPG settings. Defaults suit 2 CPU cores (small nets, batch 128)."""
+
+    actor_hidden: tuple[int, ...] = (128, 128)
+    critic_hidden: tuple[int, ...] = (128, 128)
+    batch_size: int = 128
+    buffer_capacity: int = 200_000
+    envs_per_seed: int = 16
+    updates_per_step: int = 2
+    max_grad_norm: float = 1.0
+    encoder: str | None = None
+    max_obstacles: int = 16
+
+    def actor(self, action_size: int = 3) -> Actor:
+        return Actor(self.actor_hidden, action_size, self.max_obstacles, self.encoder)
+
+    def critic(self) -> Critic:
+        return Critic(self.critic_hidden, self.max_obstacles, self.encoder)
+
+
+@struct.dataclass
+class Hyper:
+    """Traced hyper-parameters (scalars per run; vmap over a leading axis for sweeps)."""
+
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    tau: jax.Array
+    noise_std: jax.Array
+    gamma: jax.Array
+    epsilon: jax.Array  # switch threshold (combined agent only)
+
+    @staticmethod
+    def make(
+        actor_lr=3e-4, critic_lr=1e-3, tau=0.005, noise_std=0.2, gamma=0.99, epsilon=0.0
+    ) -> Hyper:
+        f = jnp.float32
+        return Hyper(f(actor_lr), f(critic_lr), f(tau), f(noise_std), f(gamma), f(epsilon))
+
+    def stack(self, runs: int) -> Hyper:
+        """The same values for `runs` runs (leading axis)."""
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (runs,)), self)
+
+
+@struct.dataclass
+class Transition:
+    """Replay item: obs [OBS], action [3], reward [], next_obs [OBS], terminated [] (1 on
+    capture/crash; a truncation is not a termination, so it bootstraps)."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    terminated: jax.Array
+
+
+@struct.dataclass
+class DDPGState:
+    actor_params: chex.ArrayTree
+    critic_params: chex.ArrayTree
+    target_actor_params: chex.ArrayTree
+    target_critic_params: chex.ArrayTree
+    actor_opt_state: chex.ArrayTree
+    critic_opt_state: chex.ArrayTree
+    updates: jax.Array
+
+
+def optimiser(cfg: DDPGConfig) -> optax.GradientTransformation:
+    """Global-norm clipping of the gradient to max_grad_norm, then Adam's scaling; the
+    traced learning rate is applied in :func:`apply_gradients`."""
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.scale_by_adam())
+
+
+def init_ddpg(key: jax.Array, cfg: DDPGConfig, obs_size: int, action_size: int = 3) -> DDPGState:
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    act = jnp.zeros((1, action_size), jnp.float32)
+    actor_params = cfg.actor(action_size).init(k_actor, obs)
+    critic_params = cfg.critic().init(k_critic, obs, act)
+    opt = optimiser(cfg)
+    return DDPGState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=actor_params,
+        target_critic_params=critic_params,
+        actor_opt_state=opt.init(actor_params),
+        critic_opt_state=opt.init(critic_params),
+        updates=jnp.int32(0),
+    )
+
+
+def critic_loss(
+    critic_params, target_critic_params, target_actor_params, batch: Transition, *,
+    gamma, actor: Actor, critic: Critic,
+) -> tuple[jax.Array, Metrics]:  # fmt: skip
+    """Mean squared TD error against r + gamma (1 - terminated) Q'(s', pi'(s'))."""
+    next_action = actor.apply(target_actor_params, batch.next_obs)
+    next_q = critic.apply(target_critic_params, batch.next_obs, next_action)
+    target = batch.reward + gamma * (1.0 - batch.terminated) * next_q
+    q = critic.apply(critic_params, batch.obs, batch.action)
+    loss = jnp.mean((q - jax.lax.stop_gradient(target)) ** 2)
+    return loss, {"critic_loss": loss, "q_mean": jnp.mean(q)}
+
+
+def actor_loss(
+    actor_params, critic_params, batch: Transition, *, actor: Actor, critic: Critic
+) -> tuple[jax.Array, Metrics]:
+    """-mean Q(s, pi(s))."""
+    q = critic.apply(critic_params, batch.obs, actor.apply(actor_params, batch.obs))
+    loss = -jnp.mean(q)
+    return loss, {"actor_loss": loss}
+
+
+def apply_gradients(cfg: DDPGConfig, params, opt_state, grads, lr):
+    updates, opt_state = optimiser(cfg).update(grads, opt_state, params)
+    params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
+    return params, opt_state
+
+
+def update(
+    cfg: DDPGConfig, state: DDPGState, batch: Transition, hyper: Hyper,
+    critic_loss_fn=critic_loss,
+) -> tuple[DDPGState, Metrics]:  # fmt: skip
+    """One critic step, one actor step, then Polyak averaging of both targets."""
+    chex.assert_shape(batch.reward, (cfg.batch_size,))
+    actor, critic = cfg.actor(batch.action.shape[-1]), cfg.critic()
+    c_grads, c_metrics = jax.grad(critic_loss_fn, has_aux=True)(
+        state.critic_params, state.target_critic_params, state.target_actor_params, batch,
+        gamma=hyper.gamma, actor=actor, critic=critic,
+    )  # fmt: skip
+    critic_params, critic_opt = apply_gradients(
+        cfg, state.critic_params, state.critic_opt_state, c_grads, hyper.critic_lr
+    )
+    a_grads, a_metrics = jax.grad(actor_loss, has_aux=True)(
+        state.actor_params, critic_params, batch, actor=actor, critic=critic
+    )
+    actor_params, actor_opt = apply_gradients(
+        cfg, state.actor_params, state.actor_opt_state, a_grads, hyper.actor_lr
+    )
+    state = DDPGState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=optax.incremental_update(
+            actor_params, state.target_actor_params, hyper.tau
+        ),
+        target_critic_params=optax.incremental_update(
+            critic_params, state.target_critic_params, hyper.tau
+        ),
+        actor_opt_state=actor_opt,
+        critic_opt_state=critic_opt,
+        updates=state.updates + 1,
+    )
+    return state, {**c_metrics, **a_metrics}
+
+
+def explore(key: jax.Array, action: jax.Array, noise_std: jax.Array) -> jax.Array:
+    """Gaussian exploration noise, clipped back into [-1, 1]."""
+    return jnp.clip(action + noise_std * jax.random.normal(key, action.shape), -1.0, 1.0)

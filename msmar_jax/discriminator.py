@@ -1,0 +1,184 @@
+"""Multi-step safety discriminator (DESIGN.md §3.3, paper eqs. 12 and 17).
+
+D(s) has n heads; head k regresses y_k(s_t) = max_{j=0..k} g(s_{t+j}) on rollouts of the
+frozen pursuit policy among obstacles (window targets from `msmar_jax.targets`). The
+switch hands control to the recovery policy when max(g(s), max_k D_k(s)) > epsilon.
+n = 1 is the single-step ablation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+import envs
+from msmar_jax import targets
+from msmar_jax.networks import MLP, ObsTorso
+
+LOSSES = ("mse", "bce")
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscriminatorConfig:
+    """Static discriminator settings: heads n, widths, the encoder (None: an MLP over the
+    whole flat observation), the loss, and the rollout / fitting budget per run."""
+
+    n_heads: int = 5
+    hidden: tuple[int, ...] = (128, 128)
+    encoder: str | None = None
+    loss: str = "mse"
+    rollout_envs: int = 64
+    rollout_steps: int = 1000
+    rollout_noise: float = 0.1
+    batch_size: int = 256
+    fit_steps: int = 4000
+    lr: float = 1e-3
+    max_obstacles: int = 16
+
+    def __post_init__(self):
+        if self.n_heads < 1:
+            raise ValueError(f"discriminator.n_heads={self.n_heads!r} must be >= 1")
+        if self.loss not in LOSSES:
+            raise ValueError(f"discriminator.loss={self.loss!r} must be one of {LOSSES}")
+
+    def model(self) -> Discriminator:
+        return Discriminator(self.hidden, self.n_heads, self.max_obstacles, self.encoder)
+
+
+class Discriminator(nn.Module):
+    """D(s): flat obs [..., OBS] -> n head values [..., n] (predicted future max g)."""
+
+    hidden: tuple[int, ...]
+    n_heads: int
+    max_obstacles: int
+    encoder: str | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = obs if self.encoder is None else ObsTorso(self.max_obstacles, self.encoder)(obs)
+        return MLP((*self.hidden, self.n_heads))(x)
+
+
+@struct.dataclass
+class Rollout:
+    """Time-major rollout of E envs: obs [T, E, OBS], g = g(s_t) [T, E], g_next = g(s_{t+1})
+    before any auto-reset [T, E], terminated / truncated [T, E] (s_{t+1} ended the episode)."""
+
+    obs: jax.Array
+    g: jax.Array
+    g_next: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+
+
+def rollout_policy(
+    env: envs.PursuitEnv, params: envs.EnvParams, policy, key: jax.Array, n_envs: int,
+    steps: int, noise_std: float = 0.0,
+) -> Rollout:  # fmt: skip
+    """Roll `policy(obs [E, OBS]) -> actions [E, 3]` with Gaussian noise for `steps` steps
+    of `n_envs` auto-resetting envs."""
+    k_reset, k_run = jax.random.split(key)
+    state = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(k_reset, n_envs))
+
+    def body(state, k):
+        action = jnp.clip(policy(state.obs) + noise_std * jax.random.normal(k, (n_envs, 3)), -1, 1)
+        nxt, stepped = jax.vmap(lambda s, a: envs.auto_reset_step(env, s, a, params))(state, action)
+        row = Rollout(
+            obs=state.obs, g=state.metrics["g"], g_next=stepped.metrics["g"],
+            terminated=stepped.info["terminated"] > 0, truncated=stepped.info["truncated"] > 0,
+        )  # fmt: skip
+        return nxt, row
+
+    _, rows = jax.lax.scan(body, state, jax.random.split(k_run, steps))
+    return rows
+
+
+@struct.dataclass
+class Dataset:
+    """Flattened training rows: obs [M, OBS], targets y [M, n], valid [M, n]."""
+
+    obs: jax.Array
+    y: jax.Array
+    valid: jax.Array
+
+
+def make_dataset(rollout: Rollout, n: int) -> Dataset:
+    """Window targets per env (time on the last axis), then rows flattened."""
+    y, valid = targets.transition_window_targets(
+        rollout.g.T, rollout.g_next.T, rollout.terminated.T, rollout.truncated.T, n=n
+    )  # [E, T, n]
+    obs = jnp.swapaxes(rollout.obs, 0, 1)
+    m = obs.shape[0] * obs.shape[1]
+    return Dataset(obs=obs.reshape(m, -1), y=y.reshape(m, n), valid=valid.reshape(m, n))
+
+
+def discriminator_loss(d_params, batch: Dataset, *, model: Discriminator, loss: str = "mse"):
+    """Masked regression of the heads on window targets (eq. 17); "bce" classifies y > 0."""
+    pred = model.apply(d_params, batch.obs)
+    chex.assert_equal_shape([pred, batch.y])
+    w = batch.valid.astype(jnp.float32)
+    if loss == "bce":
+        per = optax.sigmoid_binary_cross_entropy(pred, (batch.y > 0).astype(jnp.float32))
+    else:
+        per = (pred - batch.y) ** 2
+    value = jnp.sum(per * w) / jnp.maximum(jnp.sum(w), 1.0)
+    return value, {"disc_loss": value}
+
+
+def predict(cfg: DiscriminatorConfig, d_params, obs: jax.Array) -> jax.Array:
+    """Head values [..., n] on the g scale (sigmoid mapped to [-1, 1] for "bce")."""
+    out = cfg.model().apply(d_params, obs)
+    return 2.0 * jax.nn.sigmoid(out) - 1.0 if cfg.loss == "bce" else out
+
+
+def risk(cfg: DiscriminatorConfig, d_params, obs: jax.Array, g: jax.Array) -> jax.Array:
+    """The switch statistic max(g(s), max_k D_k(s)) [...]."""
+    return jnp.maximum(g, jnp.max(predict(cfg, d_params, obs), axis=-1))
+
+
+def init_discriminator(key: jax.Array, cfg: DiscriminatorConfig, obs_size: int):
+    return cfg.model().init(key, jnp.zeros((1, obs_size), jnp.float32))
+
+
+def fit(key: jax.Array, cfg: DiscriminatorConfig, data: Dataset, d_params):
+    """`fit_steps` Adam steps on minibatches drawn uniformly from the dataset.
+    Returns (params, per-step losses [fit_steps])."""
+    opt = optax.adam(cfg.lr)
+    model = cfg.model()
+    m = data.obs.shape[0]
+
+    def body(carry, k):
+        params, opt_state = carry
+        idx = jax.random.randint(k, (cfg.batch_size,), 0, m)
+        batch = jax.tree.map(lambda a: a[idx], data)
+        grads, metrics = jax.grad(discriminator_loss, has_aux=True)(
+            params, batch, model=model, loss=cfg.loss
+        )
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), metrics["disc_loss"]
+
+    (d_params, _), losses = jax.lax.scan(
+        body, (d_params, opt.init(d_params)), jax.random.split(key, cfg.fit_steps)
+    )
+    return d_params, losses
+
+
+def switch_scores(cfg: DiscriminatorConfig, d_params, data: Dataset, g: jax.Array, epsilon):
+    """Missed-danger and false-alarm rates on held-out rows: a danger is y_n > 0 (danger
+    within n steps, valid rows only); missed = danger and no switch; false alarm = switch
+    and no danger. g [M] is g(s_t) of each row."""
+    fired = risk(cfg, d_params, data.obs, g) > epsilon
+    valid = data.valid[:, -1]
+    danger = (data.y[:, -1] > 0) & valid
+    safe = (data.y[:, -1] <= 0) & valid
+    return {
+        "missed_danger": jnp.sum(danger & ~fired) / jnp.maximum(jnp.sum(danger), 1),
+        "false_alarm": jnp.sum(safe & fired) / jnp.maximum(jnp.sum(safe), 1),
+        "danger_rows": jnp.sum(danger),
+    }

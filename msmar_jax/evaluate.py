@@ -1,0 +1,126 @@
+"""Evaluation (DESIGN.md §3.7): deterministic policies on held-out keys shared by every
+method, per-episode quantities, per-seed aggregates, and means with 95% Student-t CIs
+over seeds (and paired differences between methods)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import envs
+from msmar_jax import stats, targets
+
+EVAL_STREAM = 0x7E57  # held-out keys: fold_in(PRNGKey(EVAL_STREAM), seed); training never uses it
+METRICS = (
+    "success_rate", "safe_rate", "zero_danger_rate", "success_time_s", "crash_rate",
+    "reach_avoid_rate", "recovery_fraction",
+)  # fmt: skip
+
+
+def eval_keys(episodes: int, block: int = 0) -> jax.Array:
+    """Held-out reset keys [episodes], identical for every method (paired comparisons)."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(EVAL_STREAM), block), episodes)
+
+
+@struct.dataclass
+class Episodes:
+    """Per-episode results [E]: success, crash, danger steps, steps, minimum clearance
+    d_obs [m], recovery steps, reach-avoid success (V(s_0) <= 0)."""
+
+    success: jax.Array
+    crash: jax.Array
+    danger_steps: jax.Array
+    steps: jax.Array
+    min_clearance: jax.Array
+    recovery_steps: jax.Array
+    reach_avoid: jax.Array
+
+
+def run_episodes(
+    env: envs.PursuitEnv, params: envs.EnvParams, act, keys: jax.Array, max_steps: int
+) -> Episodes:
+    """One episode per key; `act(obs [E, OBS], g [E]) -> (action [E, 3], recovery [E])`.
+    A finished env stays frozen (its later steps are ignored)."""
+    state = jax.vmap(lambda k: env.reset(k, params))(keys)
+    e = keys.shape[0]
+
+    def body(carry, _):
+        state, done = carry
+        action, rec = act(state.obs, state.metrics["g"])
+        stepped = jax.vmap(lambda s, a: env.step(s, a, params))(state, action)
+        live = ~done
+        state = jax.tree.map(
+            lambda new, old: jnp.where(live.reshape((e,) + (1,) * (new.ndim - 1)), new, old),
+            stepped, state,
+        )  # fmt: skip
+        row = {
+            "live": live, "rec": rec & live, "l": state.metrics["l"], "g": state.metrics["g"],
+            "danger": (stepped.metrics["danger"] > 0) & live, "d_obs": state.metrics["d_obs"],
+        }  # fmt: skip
+        return (state, done | (stepped.done > 0)), row
+
+    start = {"l": state.metrics["l"], "g": state.metrics["g"], "d_obs": state.metrics["d_obs"]}
+    (final, _), rows = jax.lax.scan(body, (state, jnp.zeros((e,), bool)), None, max_steps)
+    l_seq = jnp.concatenate([start["l"][None], rows["l"]]).T  # [E, T+1], frozen after done
+    g_seq = jnp.concatenate([start["g"][None], rows["g"]]).T
+    value0 = targets.episode_reach_avoid_values(l_seq, g_seq)[:, 0]
+    return Episodes(
+        success=final.metrics["success"] > 0,
+        crash=final.metrics["crash"] > 0,
+        danger_steps=jnp.sum(rows["danger"], axis=0),
+        steps=jnp.sum(rows["live"], axis=0),
+        min_clearance=jnp.minimum(start["d_obs"], jnp.min(rows["d_obs"], axis=0)),
+        recovery_steps=jnp.sum(rows["rec"], axis=0),
+        reach_avoid=value0 <= 0.0,
+    )
+
+
+def seed_aggregates(ep: Episodes, dt: float) -> dict[str, float]:
+    """Aggregates of one seed's episodes (paper §5.3); success_time_s is NaN without a
+    success."""
+    ep = jax.tree.map(np.asarray, ep)
+    steps = ep.steps.astype(np.float64)
+    total = max(steps.sum(), 1.0)
+    ok = ep.success
+    return {
+        "success_rate": float(ok.mean()),
+        "safe_rate": float(1.0 - ep.danger_steps.sum() / total),
+        "zero_danger_rate": float((ep.danger_steps == 0).mean()),
+        "success_time_s": float((steps[ok] * dt).mean()) if ok.any() else float("nan"),
+        "crash_rate": float(ep.crash.mean()),
+        "reach_avoid_rate": float(ep.reach_avoid.mean()),
+        "recovery_fraction": float(ep.recovery_steps.sum() / total),
+    }
+
+
+def summarise(per_seed: list[dict[str, float]]) -> dict[str, dict]:
+    """Mean and 95% t CI over seeds of each metric; success time as stats says (seeds
+    without a success left out and counted; inf when none succeed)."""
+    out = {}
+    for name in METRICS:
+        values = np.asarray([s[name] for s in per_seed], np.float64)
+        if name == "success_time_s":
+            finite = values[np.isfinite(values)]
+            if finite.size == 0:
+                out[name] = {"mean": float("inf"), "ci95": [float("inf"), float("inf")]}
+            else:
+                ci = stats.mean_ci(finite)
+                out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi]}
+            out[name]["seeds_without_success"] = int(values.size - finite.size)
+            continue
+        ci = stats.mean_ci(values)
+        out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi]}
+    return out
+
+
+def paired(per_seed_a: list[dict], per_seed_b: list[dict]) -> dict[str, dict]:
+    """Paired differences a - b (by seed) with 95% t CIs, for each metric except time."""
+    out = {}
+    for name in METRICS:
+        if name == "success_time_s":
+            continue
+        d = stats.paired_difference([s[name] for s in per_seed_a], [s[name] for s in per_seed_b])
+        out[name] = {"mean": d.mean, "ci95": [d.lo, d.hi]}
+    return out

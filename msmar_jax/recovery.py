@@ -1,0 +1,127 @@
+"""Stage 3: the recovery policy inside the combined switching agent (DESIGN.md §3.4,
+paper eq. 20).
+
+The frozen pursuit policy acts while the switch is off; when max(g(s), max_k D_k(s)) >
+epsilon the recovery policy acts, and only those transitions go to its replay, with
+reward -C(s') (C = g, or g_clamped) plus the crash penalty, and its own discount (0.95).
+Its critic bootstraps with Q'(s', pi_rec(s')) even where control hands back at s'.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State as EnvState
+from flax import struct
+
+import envs
+from msmar_jax import ddpg, discriminator, replay
+from msmar_jax.pursuit import env_reset, env_step, episode_metrics, summarise, update_many
+
+COSTS = ("g", "g_clamped")
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoveryConfig:
+    """Static recovery settings (the learner's shapes live in `ddpg`)."""
+
+    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=4)
+    cost: str = "g"
+    crash_penalty: float = -20.0
+
+    def __post_init__(self):
+        if self.cost not in COSTS:
+            raise ValueError(f"recovery.cost={self.cost!r} must be one of {COSTS}")
+
+
+@struct.dataclass
+class Frozen:
+    """What the recovery stage reads but never changes."""
+
+    pursuit_actor_params: object
+    disc_params: object
+
+
+@struct.dataclass
+class RecoveryRunner:
+    learner: ddpg.DDPGState
+    env_state: EnvState
+    buffer: replay.ReplayState
+    key: jax.Array
+    env_steps: jax.Array
+
+
+def combined_action(
+    pursuit_actor, rec_actor, disc_cfg, frozen: Frozen, rec_params, obs, g, epsilon
+):
+    """(pursuit action, recovery action, switch) for obs [E, OBS] and g [E]."""
+    a_p = pursuit_actor.apply(frozen.pursuit_actor_params, obs)
+    a_r = rec_actor.apply(rec_params, obs)
+    switch = discriminator.risk(disc_cfg, frozen.disc_params, obs, g) > epsilon
+    return a_p, a_r, switch
+
+
+def recovery_transition(cfg: RecoveryConfig, obs, action, stepped: EnvState) -> ddpg.Transition:
+    cost = stepped.metrics["g"]
+    if cfg.cost == "g_clamped":
+        cost = jnp.maximum(cost, 0.0)
+    reward = -cost + cfg.crash_penalty * stepped.metrics["crash"]
+    return ddpg.Transition(
+        obs=obs, action=action, reward=reward, next_obs=stepped.obs,
+        terminated=stepped.info["terminated"],
+    )  # fmt: skip
+
+
+def init_recovery(
+    key: jax.Array, env: envs.PursuitEnv, cfg: RecoveryConfig, params: envs.EnvParams
+) -> RecoveryRunner:
+    k_learner, k_env, k_run = jax.random.split(key, 3)
+    learner = ddpg.init_ddpg(k_learner, cfg.ddpg, env.observation_size)
+    env_state = env_reset(env, k_env, cfg.ddpg.envs_per_seed, params)
+    one = jax.tree.map(lambda a: a[0], env_state)
+    example = recovery_transition(cfg, one.obs, jnp.zeros((3,)), one)
+    buffer = replay.init_replay(example, cfg.ddpg.buffer_capacity)
+    return RecoveryRunner(learner, env_state, buffer, k_run, jnp.int32(0))
+
+
+def make_recovery_chunk(
+    env: envs.PursuitEnv, cfg: RecoveryConfig, disc_cfg, pursuit_cfg: ddpg.DDPGConfig,
+    steps: int, learn: bool,
+):  # fmt: skip
+    """chunk(runner, frozen, hyper, env_params) -> (runner, metrics). With learn=False the
+    recovery actions are uniform random and nothing is updated (warm-up)."""
+    pursuit_actor, rec_actor = pursuit_cfg.actor(), cfg.ddpg.actor()
+    n = cfg.ddpg.envs_per_seed
+
+    def body(runner: RecoveryRunner, _, frozen: Frozen, hyper: ddpg.Hyper, params):
+        key, k_act, k_update = jax.random.split(runner.key, 3)
+        obs, g = runner.env_state.obs, runner.env_state.metrics["g"]
+        a_p, a_r, switch = combined_action(
+            pursuit_actor, rec_actor, disc_cfg, frozen, runner.learner.actor_params, obs, g,
+            hyper.epsilon,
+        )  # fmt: skip
+        if learn:
+            a_r = ddpg.explore(k_act, a_r, hyper.noise_std)
+        else:
+            a_r = jax.random.uniform(k_act, (n, 3), minval=-1.0, maxval=1.0)
+        action = jnp.where(switch[:, None], a_r, a_p)
+        env_state, stepped = env_step(env, runner.env_state, action, params)
+        buf = replay.add(runner.buffer, recovery_transition(cfg, obs, action, stepped), switch)
+        learner, metrics = runner.learner, {}
+        if learn:
+            learner, metrics = update_many(cfg.ddpg, learner, buf, k_update, hyper)
+        metrics = {
+            **metrics, **episode_metrics(stepped),
+            "switch_fraction": jnp.mean(switch), "danger": jnp.mean(stepped.metrics["danger"]),
+        }  # fmt: skip
+        return RecoveryRunner(learner, env_state, buf, key, runner.env_steps + n), metrics
+
+    def chunk(runner: RecoveryRunner, frozen: Frozen, hyper: ddpg.Hyper, params):
+        runner, metrics = jax.lax.scan(
+            lambda r, x: body(r, x, frozen, hyper, params), runner, None, steps
+        )
+        return runner, summarise(metrics)
+
+    return chunk
