@@ -1,0 +1,156 @@
+"""DDPG on probe problems with known values, the masked replay against a NumPy model,
+the pursuit chunk's compile-once and determinism guarantees, and evaluation aggregates."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from msmar_jax import ddpg, evaluate, pursuit, replay
+
+OBS = envs.EGO_SIZE
+CFG = ddpg.DDPGConfig(actor_hidden=(32,), critic_hidden=(64, 64), batch_size=64, max_obstacles=0)
+
+
+def _probe_batch(key, kind):
+    """kind +1: reward 1 then terminated (Q = 1). kind -1: reward 1 then truncated into a
+    +1 state, so it bootstraps: Q = 1 + gamma * 1."""
+    k_a, k_o = jax.random.split(key)
+    sign = jnp.where(kind > 0, 1.0, -1.0)
+    obs = jnp.zeros((CFG.batch_size, OBS)).at[:, 0].set(sign)
+    obs = obs.at[:, 1].set(jax.random.normal(k_o, (CFG.batch_size,)) * 0.1)
+    nxt = jnp.zeros((CFG.batch_size, OBS)).at[:, 0].set(1.0)
+    return ddpg.Transition(
+        obs=obs,
+        action=jax.random.uniform(k_a, (CFG.batch_size, 3), minval=-1, maxval=1),
+        reward=jnp.ones((CFG.batch_size,)),
+        next_obs=nxt,
+        terminated=jnp.where(kind > 0, 1.0, 0.0) * jnp.ones((CFG.batch_size,)),
+    )
+
+
+@pytest.fixture(scope="module")
+def probe_learner():
+    hyper = ddpg.Hyper.make(critic_lr=3e-3, tau=0.05, gamma=0.9)
+    state = ddpg.init_ddpg(jax.random.PRNGKey(0), CFG, OBS)
+
+    @jax.jit
+    def train(state, key):
+        def body(state, k):
+            k1, k2 = jax.random.split(k)
+            state, _ = ddpg.update(CFG, state, _probe_batch(k1, 1), hyper)
+            state, _ = ddpg.update(CFG, state, _probe_batch(k2, -1), hyper)
+            return state, None
+
+        return jax.lax.scan(body, state, jax.random.split(key, 1500))[0]
+
+    return train(state, jax.random.PRNGKey(1)), hyper
+
+
+def _q(state, kind):
+    b = _probe_batch(jax.random.PRNGKey(9), kind)
+    return float(jnp.mean(CFG.critic().apply(state.critic_params, b.obs, b.action)))
+
+
+def test_ddpg_learns_one_step_value(probe_learner):
+    state, _ = probe_learner
+    assert abs(_q(state, 1) - 1.0) < 0.1
+
+
+def test_ddpg_bootstraps_through_truncation_not_termination(probe_learner):
+    state, hyper = probe_learner
+    assert abs(_q(state, -1) - (1.0 + float(hyper.gamma))) < 0.1
+
+
+def test_critic_loss_matches_hand_target():
+    state = ddpg.init_ddpg(jax.random.PRNGKey(3), CFG, OBS)
+    b = _probe_batch(jax.random.PRNGKey(4), -1)
+    actor, critic = CFG.actor(), CFG.critic()
+    loss, _ = ddpg.critic_loss(
+        state.critic_params, state.target_critic_params, state.target_actor_params, b,
+        gamma=0.9, actor=actor, critic=critic,
+    )  # fmt: skip
+    q_next = critic.apply(
+        state.critic_params, b.next_obs, actor.apply(state.actor_params, b.next_obs)
+    )
+    want = np.mean((np.asarray(critic.apply(state.critic_params, b.obs, b.action))
+                    - (1.0 + 0.9 * np.asarray(q_next))) ** 2)  # fmt: skip
+    np.testing.assert_allclose(float(loss), want, rtol=1e-5)
+
+
+def test_masked_replay_matches_numpy_ring():
+    cap = 7
+    state = replay.init_replay({"x": jnp.zeros(())}, cap)
+    ref, idx, size = np.zeros(cap), 0, 0
+    rng = np.random.default_rng(0)
+    for step in range(6):
+        x = np.arange(4, dtype=np.float32) + 10 * step
+        mask = rng.random(4) < 0.6
+        state = replay.add(state, {"x": jnp.asarray(x)}, jnp.asarray(mask))
+        for v in x[mask]:
+            ref[idx] = v
+            idx, size = (idx + 1) % cap, min(size + 1, cap)
+        np.testing.assert_array_equal(np.asarray(state.items["x"]), ref)
+        assert int(state.index) == idx and int(state.size) == size
+    drawn = replay.sample(state, jax.random.PRNGKey(0), 256)["x"]
+    assert set(np.asarray(drawn).tolist()) <= set(ref[:size].tolist())
+
+
+TINY = ddpg.DDPGConfig(
+    actor_hidden=(16,), critic_hidden=(16,), batch_size=8, buffer_capacity=64, envs_per_seed=2,
+    updates_per_step=1, max_obstacles=0,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_chunk():
+    env = envs.make("pursuit", evader="straight", max_obstacles=0)
+    chunk = chex.assert_max_traces(pursuit.make_chunk(env, TINY, steps=6, learn=True), n=1)
+    fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)))
+    init = jax.jit(jax.vmap(lambda k: pursuit.init_runner(k, env, TINY, env.params)))
+    return env, fn, init
+
+
+def test_chunk_traces_once_and_is_deterministic(tiny_chunk):
+    env, fn, init = tiny_chunk
+    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1), jax.random.PRNGKey(0)])
+    hyper = ddpg.Hyper.make().stack(3)
+    runner = init(keys)
+    runner, _ = fn(runner, hyper, env.params)
+    runner, _ = fn(runner, hyper, env.params)  # a second call must not retrace
+    leaves = [np.asarray(a) for a in jax.tree.leaves(runner.learner.actor_params)]
+    assert all(np.array_equal(a[0], a[2]) for a in leaves), "same seed must repeat bitwise"
+    assert any(not np.array_equal(a[0], a[1]) for a in leaves), "two seeds must differ"
+
+
+def test_seed_aggregates_by_hand():
+    ep = evaluate.Episodes(
+        success=np.array([True, False, True, False]),
+        crash=np.array([False, True, False, False]),
+        danger_steps=np.array([0, 3, 1, 0]),
+        steps=np.array([10, 20, 30, 200]),
+        min_clearance=np.array([5000.0, -1.0, 800.0, 3000.0]),
+        recovery_steps=np.array([0, 5, 10, 0]),
+        reach_avoid=np.array([True, False, False, False]),
+    )
+    agg = evaluate.seed_aggregates(ep, dt=1.0)
+    assert agg["success_rate"] == 0.5 and agg["crash_rate"] == 0.25
+    assert agg["zero_danger_rate"] == 0.5 and agg["reach_avoid_rate"] == 0.25
+    assert agg["safe_rate"] == pytest.approx(1 - 4 / 260)
+    assert agg["success_time_s"] == pytest.approx(20.0)
+    assert agg["recovery_fraction"] == pytest.approx(15 / 260)
+
+
+def test_run_episodes_reach_avoid_matches_success_without_danger():
+    env = envs.make("spheres_paper", evader="straight")
+    keys = evaluate.eval_keys(32)
+
+    def act(obs, g):  # fly straight and level: no capture expected for most episodes
+        return jnp.tile(jnp.array([-1.0 / 3.0, -0.75, 0.0]), (obs.shape[0], 1)), g > 0
+
+    ep = jax.device_get(evaluate.run_episodes(env, env.params, act, keys, 200))
+    np.testing.assert_array_equal(ep.reach_avoid, ep.success & (ep.danger_steps == 0))
+    assert np.all(ep.steps <= 200) and np.all(ep.steps >= 1)
+    assert np.all(ep.recovery_steps <= ep.steps)
