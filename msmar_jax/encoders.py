@@ -1,0 +1,198 @@
+"""Obstacle encoders (DESIGN §3.2): padded obstacle slots -> one feature vector.
+
+Every encoder is a Flax linen module called as ``encoder(obstacles, mask)`` with
+obstacles [..., N, F] (float features, nearest first) and mask [..., N] (bool or
+0/1 float; True/1 = a real obstacle), and returns z [..., out] (float32). Padded
+slots are zeroed before any computation, so nothing written into them changes
+z or any gradient (gradients into padded inputs are exactly 0). Leading axes are
+batch axes; ``jax.vmap`` works too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+__all__ = [
+    "ENCODER_KINDS",
+    "AttentionEncoder",
+    "LSTMEncoder",
+    "MLPEncoder",
+    "RNNEncoder",
+    "make_encoder",
+]
+
+ENCODER_KINDS = ("attention", "lstm", "mlp", "rnn")
+
+Activation = Callable[[jax.Array], jax.Array]
+
+
+def _check_and_clean(obstacles, mask) -> tuple[jax.Array, jax.Array]:
+    """Float32 obstacles [..., N, F] with padded slots zeroed, and a bool mask [..., N]."""
+    obstacles = jnp.asarray(obstacles, dtype=jnp.float32)
+    mask = jnp.asarray(mask).astype(bool)
+    if obstacles.ndim < 2:
+        raise ValueError(f"obstacles must be [..., N, F], got shape {obstacles.shape}")
+    chex.assert_shape(mask, obstacles.shape[:-1])
+    # where (not multiply) so NaN/inf junk in padding cannot leak into values or grads.
+    return jnp.where(mask[..., None], obstacles, 0.0), mask
+
+
+class MLP(nn.Module):
+    """Dense layers hidden..., activated, then a linear Dense(out): [..., D] -> [..., out]."""
+
+    hidden: tuple[int, ...]
+    out: int
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, width in enumerate(self.hidden):
+            x = self.activation(nn.Dense(width, name=f"hidden_{i}")(x))
+        return nn.Dense(self.out, name="out")(x)
+
+
+class AttentionEncoder(nn.Module):
+    """Masked attention pooling (paper eqs. 13-15): [..., N, F] -> z = sum_i alpha_i h_i [..., out].
+
+    h_i = MLP(x_i) [out] shared over slots; e_i = q . h_i with a learnable query
+    q [out]; alpha = softmax of e over valid slots only (max over valid slots
+    subtracted; alpha = 0 exactly on padding). All slots masked gives z = 0.
+    """
+
+    hidden: tuple[int, ...]
+    out: int
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, obstacles, mask) -> jax.Array:
+        x, mask = _check_and_clean(obstacles, mask)
+        h = MLP(self.hidden, self.out, self.activation, name="slot_mlp")(x)  # [..., N, out]
+        query = self.param("query", nn.initializers.normal(stddev=self.out**-0.5), (self.out,))
+        e = h @ query  # [..., N]
+        any_valid = mask.any(axis=-1, keepdims=True)
+        e_max = jnp.max(jnp.where(mask, e, -jnp.inf), axis=-1, keepdims=True)
+        # Softmax is shift invariant, so the shift carries no gradient.
+        e_max = jax.lax.stop_gradient(jnp.where(any_valid, e_max, 0.0))
+        # Padded exponents are exp(0) (finite) and then dropped: no inf * 0 in the VJP.
+        w = jnp.where(mask, jnp.exp(jnp.where(mask, e - e_max, 0.0)), 0.0)
+        denom = w.sum(axis=-1, keepdims=True)  # >= 1 when any slot is valid
+        alpha = w / jnp.where(any_valid, denom, 1.0)
+        z = jnp.einsum("...n,...nh->...h", alpha, h)
+        chex.assert_shape(z, mask.shape[:-1] + (self.out,))
+        return z
+
+
+class MLPEncoder(nn.Module):
+    """No-attention ablation: MLP over [zeroed flat obstacles, mask] [..., N*F + N] -> [..., out].
+
+    The padded slots are zeroed, so the layer sees N*F + N inputs that depend on
+    the valid slots and their positions only (slot order matters here, unlike attention).
+    """
+
+    hidden: tuple[int, ...]
+    out: int
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, obstacles, mask) -> jax.Array:
+        x, mask = _check_and_clean(obstacles, mask)
+        flat = x.reshape(x.shape[:-2] + (x.shape[-2] * x.shape[-1],))
+        inp = jnp.concatenate([flat, mask.astype(jnp.float32)], axis=-1)
+        z = MLP(self.hidden, self.out, self.activation, name="mlp")(inp)
+        chex.assert_shape(z, mask.shape[:-1] + (self.out,))
+        return z
+
+
+class _MaskedStep(nn.Module):
+    """One recurrent step over a slot; a padded slot (m False) leaves the carry unchanged."""
+
+    features: int
+    cell: str  # "lstm" | "rnn"
+
+    @nn.compact
+    def __call__(self, carry, inputs):
+        x, m = inputs  # x [..., D], m [...]
+        if self.cell == "lstm":
+            new_carry, _ = nn.OptimizedLSTMCell(self.features, name="cell")(carry, x)
+        else:
+            new_carry, _ = nn.SimpleCell(self.features, name="cell")(carry, x)
+        carry = jax.tree.map(lambda new, old: jnp.where(m[..., None], new, old), new_carry, carry)
+        return carry, None
+
+
+_ScanStep = nn.scan(
+    _MaskedStep,
+    variable_broadcast="params",
+    split_rngs={"params": False},
+    in_axes=0,
+    out_axes=0,
+)
+
+
+def _recurrent_encode(module: nn.Module, obstacles, mask, cell: str) -> jax.Array:
+    """Shared body of the LSTM/RNN encoders: z = final hidden state [..., out]."""
+    x, mask = _check_and_clean(obstacles, mask)
+    if module.hidden:
+        x = module.activation(
+            MLP(module.hidden[:-1], module.hidden[-1], module.activation, name="slot_mlp")(x)
+        )
+    zeros = jnp.zeros(mask.shape[:-1] + (module.out,), dtype=jnp.float32)
+    carry = (zeros, zeros) if cell == "lstm" else zeros
+    xs, ms = jnp.moveaxis(x, -2, 0), jnp.moveaxis(mask, -1, 0)  # slots first, in order
+    carry, _ = _ScanStep(module.out, cell, name="scan")(carry, (xs, ms))
+    z = carry[1] if cell == "lstm" else carry  # OptimizedLSTMCell carry is (c, h)
+    chex.assert_shape(z, mask.shape[:-1] + (module.out,))
+    return z
+
+
+class LSTMEncoder(nn.Module):
+    """LSTM over slots in order (nearest first), skipping padded slots, [..., N, F] -> [..., out].
+
+    Each slot is first embedded by an activated MLP with widths `hidden` (none if
+    empty); z is the final hidden state h (zeros when all slots are masked).
+    """
+
+    hidden: tuple[int, ...]
+    out: int
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, obstacles, mask) -> jax.Array:
+        return _recurrent_encode(self, obstacles, mask, "lstm")
+
+
+class RNNEncoder(nn.Module):
+    """Elman RNN (flax SimpleCell, tanh) over slots in order, skipping padded slots.
+
+    Same layout as `LSTMEncoder`: [..., N, F] -> final hidden state [..., out].
+    """
+
+    hidden: tuple[int, ...]
+    out: int
+    activation: Activation = nn.relu
+
+    @nn.compact
+    def __call__(self, obstacles, mask) -> jax.Array:
+        return _recurrent_encode(self, obstacles, mask, "rnn")
+
+
+_ENCODERS: dict[str, type[nn.Module]] = {
+    "attention": AttentionEncoder,
+    "lstm": LSTMEncoder,
+    "mlp": MLPEncoder,
+    "rnn": RNNEncoder,
+}
+
+
+def make_encoder(
+    kind: str, *, hidden: tuple[int, ...] = (64,), out: int = 64, activation: Activation = nn.relu
+) -> nn.Module:
+    """Obstacle encoder module of `kind` ("attention" | "lstm" | "mlp" | "rnn")."""
+    if kind not in _ENCODERS:
+        raise ValueError(f"unknown encoder kind {kind!r}; allowed: {', '.join(ENCODER_KINDS)}")
+    return _ENCODERS[kind](hidden=tuple(hidden), out=out, activation=activation)

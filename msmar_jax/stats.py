@@ -1,0 +1,159 @@
+"""Across-seed statistics for evaluation tables (DESIGN §3.7); host-side NumPy/SciPy.
+
+Every interval is a two-sided Student-t confidence interval over training seeds
+(one value per seed): mean +- t_{(1+level)/2, S-1} * sd / sqrt(S), sd with ddof=1.
+
+Non-finite values, explicitly:
+- NaN: `nan_policy="raise"` (default) raises ValueError; `"omit"` drops NaNs
+  before anything else (S counts the remaining values).
+- +inf / -inf (after NaN handling): the mean is that infinity and the interval
+  collapses to it, (inf, inf, inf); +inf mixed with -inf raises ValueError.
+- S = 1, or zero spread: lo = hi = mean.
+- No values (after omitting NaNs): ValueError.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import scipy.stats
+
+__all__ = [
+    "MeanCI",
+    "SuccessTimeSummary",
+    "mean_ci",
+    "paired_difference",
+    "success_time_summary",
+]
+
+_NAN_POLICIES = ("raise", "omit")
+
+
+class MeanCI(NamedTuple):
+    """Mean and two-sided Student-t confidence bounds, in the units of the values."""
+
+    mean: float
+    lo: float
+    hi: float
+
+
+class SuccessTimeSummary(NamedTuple):
+    """Mean over seeds of per-seed mean success time [s], with its t interval.
+
+    per_seed: each seed's mean success time [s], NaN for a seed without a success.
+    mean = lo = hi = inf when no seed has a success.
+    """
+
+    mean: float
+    lo: float
+    hi: float
+    n_seeds_with_success: int
+    n_seeds_without_success: int
+    per_seed: tuple[float, ...]
+
+
+def _clean(values, nan_policy: str, what: str) -> np.ndarray:
+    """1-D float64 array of `values` [S] after the NaN policy."""
+    if nan_policy not in _NAN_POLICIES:
+        raise ValueError(f"nan_policy must be one of {_NAN_POLICIES}, got {nan_policy!r}")
+    x = np.asarray(values, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"{what} must be 1-D (one value per seed), got shape {x.shape}")
+    nan = np.isnan(x)
+    if nan.any():
+        if nan_policy == "raise":
+            raise ValueError(
+                f"{what} has {int(nan.sum())} NaN of {x.size}; pass nan_policy='omit' to drop them"
+            )
+        x = x[~nan]
+    if x.size == 0:
+        raise ValueError(f"{what} has no values")
+    return x
+
+
+def _check_level(level: float) -> None:
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+
+
+def _t_interval(x: np.ndarray, level: float) -> MeanCI:
+    """Student-t interval of the mean of x [S] (finite or one-signed infinite)."""
+    _check_level(level)
+    pos_inf, neg_inf = np.isposinf(x).any(), np.isneginf(x).any()
+    if pos_inf and neg_inf:
+        raise ValueError("values hold both +inf and -inf; their mean is undefined")
+    if pos_inf or neg_inf:
+        m = math.inf if pos_inf else -math.inf
+        return MeanCI(m, m, m)
+    mean = float(np.mean(x))
+    if x.size == 1:
+        return MeanCI(mean, mean, mean)
+    sem = float(np.std(x, ddof=1)) / math.sqrt(x.size)
+    if sem == 0.0:
+        return MeanCI(mean, mean, mean)
+    half = float(scipy.stats.t.ppf(0.5 + level / 2.0, df=x.size - 1)) * sem
+    return MeanCI(mean, mean - half, mean + half)
+
+
+def mean_ci(values: Sequence[float], level: float = 0.95, *, nan_policy: str = "raise") -> MeanCI:
+    """Mean over seeds of values [S] with its Student-t CI at `level` (see module notes)."""
+    return _t_interval(_clean(values, nan_policy, "values"), level)
+
+
+def paired_difference(
+    a: Sequence[float], b: Sequence[float], level: float = 0.95, *, nan_policy: str = "raise"
+) -> MeanCI:
+    """Mean of the per-seed differences a - b [S] (paired by seed) with its t CI.
+
+    a and b must have the same shape; a NaN in either (or inf - inf) is a NaN
+    difference and follows `nan_policy` (the pair is dropped under "omit").
+    """
+    a_arr, b_arr = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a_arr.shape != b_arr.shape:
+        raise ValueError(f"paired values need equal shapes, got {a_arr.shape} and {b_arr.shape}")
+    with np.errstate(invalid="ignore"):
+        diff = a_arr - b_arr
+    return _t_interval(_clean(diff, nan_policy, "a - b"), level)
+
+
+def success_time_summary(
+    per_seed_times: Sequence[Sequence[float]],
+    per_seed_successes: Sequence[Sequence[bool]],
+    level: float = 0.95,
+) -> SuccessTimeSummary:
+    """Mean success time [s] over seeds, each seed averaged over its successful episodes.
+
+    per_seed_times[s]: episode times [E_s] in seconds (values of unsuccessful
+    episodes are ignored, so inf/NaN there is fine); per_seed_successes[s]: bool
+    [E_s]. A seed without a success is left out of the mean and counted in
+    n_seeds_without_success; when no seed succeeds, mean = lo = hi = inf. A
+    non-finite time of a successful episode raises ValueError.
+    """
+    _check_level(level)
+    if len(per_seed_times) != len(per_seed_successes):
+        raise ValueError(
+            f"got times for {len(per_seed_times)} seeds and successes for {len(per_seed_successes)}"
+        )
+    per_seed = []
+    for s, (times, succ) in enumerate(zip(per_seed_times, per_seed_successes, strict=True)):
+        t_arr = np.asarray(times, dtype=np.float64)
+        ok = np.asarray(succ, dtype=bool)
+        if t_arr.shape != ok.shape or t_arr.ndim != 1:
+            raise ValueError(
+                f"seed {s}: times {t_arr.shape} and successes {ok.shape} must be equal 1-D shapes"
+            )
+        if not np.isfinite(t_arr[ok]).all():
+            raise ValueError(f"seed {s}: a successful episode has a non-finite time")
+        per_seed.append(float(np.mean(t_arr[ok])) if ok.any() else math.nan)
+    per_seed_arr = np.asarray(per_seed, dtype=np.float64)
+    with_success = per_seed_arr[~np.isnan(per_seed_arr)]
+    n_with = int(with_success.size)
+    n_without = len(per_seed) - n_with
+    if n_with == 0:
+        ci = MeanCI(math.inf, math.inf, math.inf)
+    else:
+        ci = _t_interval(with_success, level)
+    return SuccessTimeSummary(ci.mean, ci.lo, ci.hi, n_with, n_without, tuple(per_seed))

@@ -1,0 +1,109 @@
+"""Across-seed statistics against scipy.stats and hand-fixed numbers."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from msmar_jax.stats import mean_ci, paired_difference, success_time_summary
+
+
+def test_mean_ci_hand_numbers():
+    # x = 1..5: mean 3, sd = sqrt(2.5), sem = sqrt(0.5) = 0.70711,
+    # t_{0.975, 4} = 2.776445 (table value), half width = 1.963243.
+    mean, lo, hi = mean_ci([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert mean == 3.0
+    np.testing.assert_allclose([lo, hi], [3.0 - 1.963243, 3.0 + 1.963243], atol=1e-6)
+
+
+@pytest.mark.parametrize("level", [0.5, 0.9, 0.95, 0.99])
+def test_mean_ci_matches_scipy(level):
+    x = np.random.default_rng(3).normal(0.4, 0.2, 8)
+    want = scipy.stats.ttest_1samp(x, 0.0).confidence_interval(level)
+    mean, lo, hi = mean_ci(x, level)
+    np.testing.assert_allclose(mean, x.mean(), rtol=1e-12)
+    np.testing.assert_allclose([lo, hi], [want.low, want.high], rtol=1e-12)
+
+
+def test_mean_ci_degenerate_cases():
+    assert tuple(mean_ci([0.7])) == (0.7, 0.7, 0.7)  # one seed: no spread to estimate
+    assert tuple(mean_ci([2.0, 2.0, 2.0])) == (2.0, 2.0, 2.0)  # zero spread
+    assert tuple(mean_ci([1.0, math.inf, 2.0])) == (math.inf,) * 3
+    assert tuple(mean_ci([-math.inf, 2.0])) == (-math.inf,) * 3
+    with pytest.raises(ValueError, match=r"\+inf and -inf"):
+        mean_ci([math.inf, -math.inf])
+    with pytest.raises(ValueError, match="NaN"):
+        mean_ci([1.0, math.nan, 2.0])
+    # omit drops the NaN: same as the two finite values
+    assert tuple(mean_ci([1.0, math.nan, 2.0], nan_policy="omit")) == tuple(mean_ci([1.0, 2.0]))
+    with pytest.raises(ValueError, match="no values"):
+        mean_ci([])
+    with pytest.raises(ValueError, match="no values"):
+        mean_ci([math.nan], nan_policy="omit")
+    with pytest.raises(ValueError, match="level"):
+        mean_ci([1.0, 2.0], level=1.0)
+    with pytest.raises(ValueError, match="nan_policy"):
+        mean_ci([1.0, 2.0], nan_policy="drop")
+    with pytest.raises(ValueError, match="1-D"):
+        mean_ci([[1.0, 2.0]])
+
+
+def test_mean_ci_two_values_hand():
+    # x = (1, 3): mean 2, sd = sqrt(2), sem = 1, t_{0.975, 1} = 12.706205.
+    mean, lo, hi = mean_ci([1.0, 3.0])
+    assert mean == 2.0
+    np.testing.assert_allclose([lo, hi], [2.0 - 12.706205, 2.0 + 12.706205], atol=1e-6)
+
+
+def test_paired_difference_matches_scipy():
+    rng = np.random.default_rng(5)
+    a = rng.normal(0.8, 0.1, 10)
+    b = a - 0.05 + rng.normal(0.0, 0.02, 10)
+    want = scipy.stats.ttest_rel(a, b).confidence_interval(0.95)
+    mean, lo, hi = paired_difference(a, b)
+    np.testing.assert_allclose(mean, np.mean(a - b), rtol=1e-12)
+    np.testing.assert_allclose([lo, hi], [want.low, want.high], rtol=1e-12)
+    # Pairing matters: the unpaired spread would give a much wider interval.
+    assert hi - lo < 0.5 * (mean_ci(a).hi - mean_ci(a).lo)
+
+
+def test_paired_difference_hand_and_errors():
+    # a - b = (1, 1, 1): no spread.
+    assert tuple(paired_difference([2.0, 3.0, 4.0], [1.0, 2.0, 3.0])) == (1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="equal shapes"):
+        paired_difference([1.0, 2.0], [1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        paired_difference([math.inf, 1.0], [math.inf, 0.0])  # inf - inf
+    got = paired_difference([math.nan, 1.0, 3.0], [0.0, 0.0, 1.0], nan_policy="omit")
+    assert tuple(got) == tuple(mean_ci([1.0, 2.0]))
+
+
+def test_success_time_summary_hand_numbers():
+    times = [
+        [10.0, 20.0, 99.0],  # successes 10, 20 -> 15
+        [30.0, math.inf],  # success 30 -> 30 (the failed episode's inf is ignored)
+        [5.0, 6.0],  # no success: left out, counted
+        [40.0, 50.0, 60.0],  # success 60 -> 60
+    ]
+    successes = [[True, True, False], [True, False], [False, False], [False, False, True]]
+    out = success_time_summary(times, successes)
+    assert out.n_seeds_with_success == 3 and out.n_seeds_without_success == 1
+    assert out.per_seed[:2] == (15.0, 30.0) and math.isnan(out.per_seed[2])
+    assert out.per_seed[3] == 60.0
+    assert (out.mean, out.lo, out.hi) == tuple(mean_ci([15.0, 30.0, 60.0]))
+    assert out.mean == 35.0
+
+
+def test_success_time_summary_none_succeed_and_errors():
+    out = success_time_summary([[1.0, 2.0], [3.0]], [[False, False], [False]])
+    assert (out.mean, out.lo, out.hi) == (math.inf, math.inf, math.inf)
+    assert out.n_seeds_with_success == 0 and out.n_seeds_without_success == 2
+    out = success_time_summary(np.array([[4.0, 8.0]]), np.array([[True, True]]))  # one seed
+    assert (out.mean, out.lo, out.hi) == (6.0, 6.0, 6.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        success_time_summary([[math.nan]], [[True]])
+    with pytest.raises(ValueError, match="seed 0"):
+        success_time_summary([[1.0, 2.0]], [[True]])
+    with pytest.raises(ValueError, match="seeds"):
+        success_time_summary([[1.0]], [[True], [True]])
