@@ -22,6 +22,12 @@ PROFILES = {
         "recovery_chunks_per_level": 3,
         "eval_episodes": 128,
     },
+    "medium": {
+        "seeds": 4,
+        "pursuit_chunks": 90,
+        "recovery_chunks_per_level": 8,
+        "eval_episodes": 512,
+    },
     "full": {
         "seeds": 8,
         "pursuit_chunks": 160,

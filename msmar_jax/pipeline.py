@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from envs import reference
 from msmar_jax import ddpg, discriminator, evaluate, pursuit, recovery, replay
 
 
@@ -27,7 +28,10 @@ class PipelineConfig:
     pursuit_evader: str = "flee"
     pursuit: ddpg.DDPGConfig = ddpg.DDPGConfig(max_obstacles=0, envs_per_seed=8, updates_per_step=4)
     pursuit_hyper: tuple = ()
-    pursuit_warmup_chunks: int = 1
+    pursuit_warmup_chunks: int = 3
+    pursuit_demo: str = (
+        "lead"  # warm-up actions: "lead" (scripted lead pursuit + noise) or "random"
+    )
     pursuit_chunks: int = 100
     train_scenario: str = "mixed"
     levels: tuple[int, ...] = (0, 1, 2, 3)
@@ -63,7 +67,8 @@ def train_pursuit(cfg: PipelineConfig):
     )
     curve = []
     for learn, chunks in ((False, cfg.pursuit_warmup_chunks), (True, cfg.pursuit_chunks)):
-        chunk = pursuit.make_chunk(env, cfg.pursuit, cfg.chunk_steps, learn)
+        demo = reference.lead_pursuit if cfg.pursuit_demo == "lead" else None
+        chunk = pursuit.make_chunk(env, cfg.pursuit, cfg.chunk_steps, learn, demo)
         fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)), donate_argnums=0)
         for i in range(chunks):
             t0 = time.perf_counter()

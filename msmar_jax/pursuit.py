@@ -62,9 +62,14 @@ def init_runner(
     return RunnerState(learner, env_state, buffer, k_run, jnp.int32(0))
 
 
-def make_chunk(env: envs.PursuitEnv, cfg: ddpg.DDPGConfig, steps: int, learn: bool):
+def make_chunk(
+    env: envs.PursuitEnv, cfg: ddpg.DDPGConfig, steps: int, learn: bool, demo_policy=None
+):
     """chunk(runner, hyper, env_params) -> (runner, metrics summed/averaged over the chunk).
-    With learn=False the actions are uniform random and nothing is updated (warm-up)."""
+    With learn=False nothing is updated (warm-up) and the actions are uniform random, or
+    `demo_policy(env_config, env_params, game_state) -> action [3]` (e.g. the scripted
+    lead pursuit of envs.reference) with the exploration noise, filling the replay with
+    demonstrations."""
     actor = cfg.actor()
 
     def body(runner: RunnerState, _, hyper: ddpg.Hyper, params: envs.EnvParams):
@@ -72,6 +77,10 @@ def make_chunk(env: envs.PursuitEnv, cfg: ddpg.DDPGConfig, steps: int, learn: bo
         obs = runner.env_state.obs
         if learn:
             action = actor.apply(runner.learner.actor_params, obs)
+            action = ddpg.explore(k_act, action, hyper.noise_std)
+        elif demo_policy is not None:
+            gs = runner.env_state.pipeline_state
+            action = jax.vmap(lambda s: demo_policy(env.config, params, s))(gs)
             action = ddpg.explore(k_act, action, hyper.noise_std)
         else:
             action = jax.random.uniform(k_act, (cfg.envs_per_seed, 3), minval=-1.0, maxval=1.0)

@@ -1,0 +1,180 @@
+"""`msmar bench train`: env steps/s and updates/s with learning for 1 and 16 vmapped
+seeds, compile time per stage, peak memory, and the achieved FLOP/s of a DDPG update
+against the machine's dense-matmul FLOP/s (DESIGN.md §5).
+
+Each (stage, seeds) cell runs in its own subprocess so that its peak RSS is its own.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+STAGES = ("pursuit", "recovery")
+
+
+def _quiet_imports():
+    with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import warp"
+        import jax
+
+        import envs  # noqa: F401
+        from msmar_jax import ddpg, discriminator, pursuit, recovery  # noqa: F401
+    return jax
+
+
+def matmul_flops(n: int = 1024, repeats: int = 20) -> float:
+    """Measured float32 dense matmul FLOP/s (n x n @ n x n, jitted, best of repeats)."""
+    jax = _quiet_imports()
+    import jax.numpy as jnp
+
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f(a).block_until_ready()
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * n**3 / best
+
+
+def update_flops_per_s(seeds: int, repeats: int = 20) -> dict:
+    """Achieved FLOP/s of the pursuit DDPG update (XLA's cost analysis of one update,
+    vmapped over seeds, divided by its measured time)."""
+    jax = _quiet_imports()
+    import jax.numpy as jnp
+
+    from msmar_jax import ddpg
+
+    cfg = ddpg.DDPGConfig(max_obstacles=0)
+    obs = 22
+    state = jax.vmap(lambda k: ddpg.init_ddpg(k, cfg, obs))(
+        jax.random.split(jax.random.PRNGKey(0), seeds)
+    )
+    b = cfg.batch_size
+    batch = ddpg.Transition(
+        obs=jnp.ones((seeds, b, obs)), action=jnp.zeros((seeds, b, 3)),
+        reward=jnp.ones((seeds, b)), next_obs=jnp.ones((seeds, b, obs)),
+        terminated=jnp.zeros((seeds, b)),
+    )  # fmt: skip
+    hyper = ddpg.Hyper.make().stack(seeds)
+    fn = jax.jit(jax.vmap(lambda s, x, h: ddpg.update(cfg, s, x, h)[0]))
+    compiled = fn.lower(state, batch, hyper).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    flops = float(cost.get("flops", 0.0))
+    out = compiled(state, batch, hyper)
+    jax.block_until_ready(out)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(compiled(state, batch, hyper))
+        best = min(best, time.perf_counter() - t)
+    return {"seeds": seeds, "flops_per_update_call": flops, "seconds": best, "flop_s": flops / best}
+
+
+def worker(stage: str, seeds: int, chunks: int) -> dict:
+    """Train `chunks` chunks of `stage` for `seeds` vmapped seeds; return the record."""
+    jax = _quiet_imports()
+    import jax.numpy as jnp
+
+    import envs
+    from msmar_jax import ddpg, discriminator, pursuit, recovery
+
+    steps = 100
+    if stage == "pursuit":
+        env = envs.make("pursuit", evader="flee", max_obstacles=0)
+        cfg = ddpg.DDPGConfig(max_obstacles=0, envs_per_seed=8, updates_per_step=4)
+        runner = jax.jit(jax.vmap(lambda k: pursuit.init_runner(k, env, cfg, env.params)))(
+            jax.random.split(jax.random.PRNGKey(0), seeds)
+        )
+        chunk = pursuit.make_chunk(env, cfg, steps, learn=True)
+        fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)))
+        args = (ddpg.Hyper.make().stack(seeds), env.params)
+        per_step_updates, n_envs = cfg.updates_per_step, cfg.envs_per_seed
+    else:
+        env = envs.make("mixed", evader="flee")
+        rc = recovery.RecoveryConfig()
+        pc = ddpg.DDPGConfig(max_obstacles=0)
+        dc = discriminator.DiscriminatorConfig()
+        keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+        runner = jax.jit(jax.vmap(lambda k: recovery.init_recovery(k, env, rc, env.params)))(keys)
+        frozen = recovery.Frozen(
+            jax.vmap(lambda k: ddpg.init_ddpg(k, pc, env.observation_size).actor_params)(keys),
+            jax.vmap(lambda k: discriminator.init_discriminator(k, dc, env.observation_size))(keys),
+        )
+        chunk = recovery.make_recovery_chunk(env, rc, dc, pc, steps, learn=True)
+        fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, 0, None)))
+        args = (frozen, ddpg.Hyper.make(gamma=0.95).stack(seeds), env.params)
+        per_step_updates, n_envs = rc.ddpg.updates_per_step, rc.ddpg.envs_per_seed
+    t = time.perf_counter()
+    compiled = fn.lower(runner, *args).compile()
+    compile_s = time.perf_counter() - t
+    runner, m = compiled(runner, *args)
+    jax.block_until_ready(m)
+    t = time.perf_counter()
+    for _ in range(chunks):
+        runner, m = compiled(runner, *args)
+    jax.block_until_ready(m)
+    wall = time.perf_counter() - t
+    env_steps = chunks * steps * n_envs * seeds
+    updates = chunks * steps * per_step_updates * seeds
+    del jnp
+    return {
+        "stage": stage,
+        "seeds": seeds,
+        "env_steps_per_s": env_steps / wall,
+        "updates_per_s": updates / wall,
+        "compile_s": compile_s,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+def run_cell(stage: str, seeds: int, chunks: int) -> dict:
+    cmd = [sys.executable, "-m", "msmar_jax.bench_train", stage, str(seeds), str(chunks)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ.copy())
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_train(seed_counts=(1, 16), chunks: int = 3) -> dict:
+    results = [run_cell(s, n, chunks) for s in STAGES for n in seed_counts]
+    machine = f"{platform.machine()} {os.cpu_count()} cores"
+    return {
+        "machine": machine,
+        "results": results,
+        "matmul_flop_s": matmul_flops(),
+        "update_flop_s": [update_flops_per_s(n) for n in seed_counts],
+    }
+
+
+def print_table(report: dict) -> None:
+    print(f"machine: {report['machine']}")
+    print(f"{'stage':>9} {'seeds':>5} {'env steps/s':>12} {'updates/s':>10} "
+          f"{'compile s':>9} {'peak MB':>8}")  # fmt: skip
+    for r in report["results"]:
+        print(
+            f"{r['stage']:>9} {r['seeds']:>5} {r['env_steps_per_s']:>12.0f} "
+            f"{r['updates_per_s']:>10.0f} {r['compile_s']:>9.1f} {r['peak_rss_mb']:>8.0f}"
+        )
+    mm = report["matmul_flop_s"]
+    print(f"dense matmul: {mm / 1e9:.1f} GFLOP/s")
+    for u in report["update_flop_s"]:
+        print(f"DDPG update, {u['seeds']} seeds: {u['flop_s'] / 1e9:.2f} GFLOP/s "
+              f"({100 * u['flop_s'] / mm:.1f}% of matmul)")  # fmt: skip
+    by = {(r["stage"], r["seeds"]): r for r in report["results"]}
+    for stage in STAGES:
+        if (stage, 1) in by and (stage, 16) in by:
+            ratio = by[(stage, 16)]["env_steps_per_s"] / by[(stage, 1)]["env_steps_per_s"]
+            print(f"{stage}: 16 vmapped seeds give {ratio:.1f}x the env steps/s of one seed")
+
+
+if __name__ == "__main__":
+    stage, seeds, chunks = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    print(json.dumps(worker(stage, seeds, chunks)))
