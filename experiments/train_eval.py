@@ -91,6 +91,10 @@ def main(argv=None) -> int:
         "msmar_minus_pursuit_only": evaluate.paired(ms, po),
         "discriminator": {k: [float(x) for x in v] for k, v in scores.items()},
     }  # fmt: skip
+    from msmar_jax import run_io
+
+    params = {"pursuit": p_params, "disc": d_params, "recovery": rec.actor_params}
+    run_io.save_run(args.out, cfg, epsilon, params)
     write_json(args.out / "evaluation.json", result)
     write_json(args.out / "curves.json", {"pursuit": p_curve, "recovery": r_curve})
     for m in result["methods"]:

@@ -214,8 +214,12 @@ def evaluate_methods(
     dt = float(env.params.dt)
     po = jax.device_get(jax.jit(jax.vmap(pursuit_only))(pursuit_actor_params))
     ms = jax.device_get(jax.jit(jax.vmap(msmar))(pursuit_actor_params, d_params, rec_actor_params))
-    split = lambda eps: [jax.tree.map(lambda a: a[s], eps) for s in range(cfg.seeds)]  # noqa: E731
     return (
-        [evaluate.seed_aggregates(e, dt) for e in split(po)],
-        [evaluate.seed_aggregates(e, dt) for e in split(ms)],
+        [evaluate.seed_aggregates(e, dt) for e in _per_seed(po, cfg.seeds)],
+        [evaluate.seed_aggregates(e, dt) for e in _per_seed(ms, cfg.seeds)],
     )
+
+
+def _per_seed(tree, seeds: int) -> list:
+    """Split a pytree with a leading seed axis into one pytree per seed."""
+    return [jax.tree.map(lambda a, i=i: a[i], tree) for i in range(seeds)]

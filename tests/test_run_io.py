@@ -1,0 +1,76 @@
+"""Saving a run and loading it back as a policy: round trip and damaged files."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+import msmar_jax
+from msmar_jax import ddpg, discriminator, pipeline, run_io
+
+CFG = pipeline.PipelineConfig(
+    seeds=2,
+    pursuit=ddpg.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), max_obstacles=0),
+    disc=discriminator.DiscriminatorConfig(hidden=(8,), n_heads=3),
+)
+
+
+def _params(key):
+    obs = envs.make(CFG.train_scenario).observation_size
+    k1, k2, k3 = jax.random.split(key, 3)
+    return {
+        "pursuit": ddpg.init_ddpg(k1, CFG.pursuit, envs.EGO_SIZE).actor_params,
+        "disc": discriminator.init_discriminator(k2, CFG.disc, obs),
+        "recovery": ddpg.init_ddpg(k3, CFG.recovery.ddpg, obs).actor_params,
+    }
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    params = jax.vmap(_params)(jax.random.split(jax.random.PRNGKey(0), CFG.seeds))
+    run_io.save_run(run_dir, CFG, 0.1, params)
+    return run_dir, params
+
+
+def test_round_trip_restores_config_and_params(saved):
+    run_dir, params = saved
+    cfg, eps, restored = run_io.load_run(run_dir)
+    assert cfg == CFG and eps == pytest.approx(0.1)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(restored), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_loaded_policy_acts_like_its_networks(saved):
+    run_dir, params = saved
+    env = envs.make(CFG.train_scenario)
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 4))
+    pursuit = msmar_jax.load_policy(run_dir, seed=1, policy="pursuit")
+    want = CFG.pursuit.actor().apply(jax.tree.map(lambda a: a[1], params["pursuit"]), state.obs)
+    np.testing.assert_allclose(np.asarray(pursuit(state.obs)), np.asarray(want), atol=1e-6)
+    combined = msmar_jax.load_policy(run_dir, seed=1)
+    out = np.asarray(combined(state.obs))
+    assert out.shape == (4, 3) and np.all(np.abs(out) <= 1.0)
+
+
+def test_damaged_config_names_the_file(saved, tmp_path):
+    run_dir, _ = saved
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="config.json"):
+        run_io.load_run(bad)
+
+
+def test_mismatched_checkpoint_names_the_params(saved, tmp_path):
+    run_dir, _ = saved
+    meta = json.loads((run_dir / "config.json").read_text())
+    meta["pipeline"]["disc"]["n_heads"] = 7  # params on disk have 3 heads
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps(meta))
+    (other / "params").symlink_to(run_dir / "params")
+    with pytest.raises(ValueError, match="params"):
+        run_io.load_run(other)
