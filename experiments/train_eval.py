@@ -77,6 +77,15 @@ def main(argv=None) -> int:
 
     from msmar_jax import evaluate
 
+    pursuit_eval = {}
+    for evader in ("straight", "flee", "advantage"):
+        learned, ref = pipeline.evaluate_pursuit(cfg, p_params, evader)
+        pursuit_eval[evader] = {
+            "pursuit_policy": evaluate.summarise(learned),
+            "per_seed_success": [s["success_rate"] for s in learned],
+            "lead_pursuit_reference": ref,
+        }
+
     result = {
         "profile": args.profile,
         "scenario": cfg.eval_scenario,
@@ -90,6 +99,7 @@ def main(argv=None) -> int:
         ],
         "msmar_minus_pursuit_only": evaluate.paired(ms, po),
         "discriminator": {k: [float(x) for x in v] for k, v in scores.items()},
+        "pursuit_scenario": pursuit_eval,
     }  # fmt: skip
     from msmar_jax import run_io
 

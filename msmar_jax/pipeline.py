@@ -223,3 +223,27 @@ def evaluate_methods(
 def _per_seed(tree, seeds: int) -> list:
     """Split a pytree with a leading seed axis into one pytree per seed."""
     return [jax.tree.map(lambda a, i=i: a[i], tree) for i in range(seeds)]
+
+
+def evaluate_pursuit(cfg: PipelineConfig, pursuit_actor_params, evader: str):
+    """Stage-1 policy in `pursuit` (no obstacles) against `evader`, per seed, and the
+    scripted lead-pursuit reference on the same held-out keys."""
+    env = envs.make("pursuit", evader=evader)
+    actor = cfg.pursuit.actor()
+    keys = evaluate.eval_keys(cfg.eval_episodes, block=1)
+    max_steps = int(env.params.max_steps)
+
+    def one(p_params):
+        def act(obs, g):
+            return actor.apply(p_params, obs), jnp.zeros(obs.shape[0], bool)
+
+        return evaluate.run_episodes(env, env.params, act, keys, max_steps)
+
+    eps = jax.device_get(jax.jit(jax.vmap(one))(pursuit_actor_params))
+    dt = float(env.params.dt)
+    learned = [evaluate.seed_aggregates(e, dt) for e in _per_seed(eps, cfg.seeds)]
+    ref = reference.rollout(env.config, env.params, reference.lead_pursuit, keys, max_steps)
+    return learned, {
+        "success_rate": float(jnp.mean(ref.success)),
+        "crash_rate": float(jnp.mean(ref.crash)),
+    }

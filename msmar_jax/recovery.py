@@ -27,7 +27,7 @@ COSTS = ("g", "g_clamped")
 class RecoveryConfig:
     """Static recovery settings (the learner's shapes live in `ddpg`)."""
 
-    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=4)
+    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
     cost: str = "g"
     crash_penalty: float = -20.0
 
