@@ -23,6 +23,7 @@ bench: $(VENV_STAMP)
 
 demo: $(VENV_STAMP)
 	$(PY) -m msmar_jax demo --out runs/demo
+	$(PY) experiments/train_eval.py --profile quick --out runs/quick
 
 clean:
 	rm -rf .venv runs .pytest_cache

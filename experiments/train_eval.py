@@ -18,8 +18,8 @@ import tempfile
 PROFILES = {
     "quick": {
         "seeds": 2,
-        "pursuit_chunks": 24,
-        "recovery_chunks_per_level": 3,
+        "pursuit_chunks": 70,
+        "recovery_chunks_per_level": 2,
         "eval_episodes": 128,
     },
     "medium": {
@@ -30,7 +30,7 @@ PROFILES = {
     },
     "full": {
         "seeds": 8,
-        "pursuit_chunks": 160,
+        "pursuit_chunks": 90,
         "recovery_chunks_per_level": 12,
         "eval_episodes": 512,
     },
