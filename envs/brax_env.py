@@ -8,6 +8,8 @@ fresh start from a fresh key carried in the game state. All game state lives in
 
 from __future__ import annotations
 
+import numbers
+
 import jax
 import jax.numpy as jnp
 from brax.envs import base as brax_base
@@ -16,7 +18,7 @@ from brax.envs.wrappers.training import Wrapper
 
 from envs import core
 from envs.observation import observation_size
-from envs.params import EnvConfig, EnvParams, make_params
+from envs.params import DEFAULTS, EnvConfig, EnvParams, make_params, suggest
 
 METRIC_KEYS = ("success", "crash", "danger", "g", "l", "range", "d_obs")
 
@@ -82,40 +84,81 @@ class PursuitEnv(brax_base.Env):
         )
 
 
+def _where_done(done: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """a where `done` (shape [...]) else b, for leaves of shape [..., *rest]."""
+    return jnp.where(jnp.reshape(done, done.shape + (1,) * (a.ndim - done.ndim)), a, b)
+
+
+def _restart_done(
+    env: PursuitEnv, stepped: brax_base.State, params: EnvParams | None
+) -> brax_base.State:
+    """`stepped` with each done env's game state, observation and metrics replaced by a
+    fresh start drawn from a key split off that env's own key. Works for any batch shape
+    [...] (that of `stepped.done`). Metrics describe the state to continue from (so
+    `metrics["g"]` is always g of the current state, as learners need); reward, done and
+    info (terminated / truncated) stay those of the transition."""
+    done = stepped.done > 0
+    game_keys = stepped.pipeline_state.key
+    flat = jnp.reshape(game_keys, (-1,) + game_keys.shape[done.ndim :])
+    fresh = jax.vmap(lambda k: env.reset(jax.random.fold_in(k, 1), params))(flat)
+    fresh = jax.tree.map(lambda a: jnp.reshape(a, done.shape + a.shape[1:]), fresh)
+    return stepped.replace(
+        pipeline_state=jax.tree.map(
+            lambda a, b: _where_done(done, a, b), fresh.pipeline_state, stepped.pipeline_state
+        ),
+        obs=_where_done(done, fresh.obs, stepped.obs),
+        metrics=jax.tree.map(
+            lambda a, b: _where_done(done, a, b), fresh.metrics, stepped.metrics
+        ),
+    )
+
+
 def auto_reset_step(
     env: PursuitEnv, state: brax_base.State, action: jax.Array, params: EnvParams | None = None
 ) -> tuple[brax_base.State, brax_base.State]:
     """Step one env; where it is done, continue from a fresh start drawn from a key split
-    off the env's own key. Returns (state to continue from, the stepped state itself,
-    which holds the transition's terminal observation, reward, done and info)."""
+    off the env's own key. Returns (state to continue from, the stepped state itself).
+
+    The stepped state holds the transition: terminal observation, reward, done, metrics
+    and info. The state to continue from has the fresh start's game state, observation
+    and metrics (unlike brax's `AutoResetWrapper`, which keeps the terminal metrics) but
+    keeps the transition's reward, done and info (terminated / truncated)."""
     stepped = env.step(state, action, params)
-    key_reset = jax.random.fold_in(stepped.pipeline_state.key, 1)
-    fresh = env.reset(key_reset, params)
-    done = stepped.done > 0
-    nxt = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
-    return nxt.replace(reward=stepped.reward, done=stepped.done), stepped
+    return _restart_done(env, stepped, params), stepped
 
 
 class FreshAutoResetWrapper(Wrapper):
     """brax-style auto-reset with fresh starts: like brax's `AutoResetWrapper`, but a done
-    env restarts from a newly drawn start. Works on batched (vmapped) states."""
+    env restarts from a newly drawn start. Steps through the wrappers it wraps (e.g.
+    brax's `EpisodeWrapper` and `VmapWrapper`, whose step counter restarts with the
+    episode) and works on batched states of any batch shape."""
 
     def reset(self, rng: jax.Array) -> brax_base.State:
         return self.env.reset(rng)
 
     def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
-        base = self.env.unwrapped
-        if state.obs.ndim > 1:
-            nxt, _ = jax.vmap(lambda s, a: auto_reset_step(base, s, a))(state, action)
-        else:
-            nxt, _ = auto_reset_step(base, state, action)
-        return nxt
+        if "steps" in state.info:  # brax's EpisodeWrapper counter starts again after a done
+            steps = jnp.where(
+                state.done > 0, jnp.zeros_like(state.info["steps"]), state.info["steps"]
+            )
+            state = state.replace(info={**state.info, "steps": steps})
+        stepped = self.env.step(state.replace(done=jnp.zeros_like(state.done)), action)
+        return _restart_done(self.env.unwrapped, stepped, None)
 
 
 def make(scenario: str = "pursuit", **overrides) -> PursuitEnv:
     """Build the env: `scenario` and static settings (evader, max_obstacles, substeps,
     evader_every, evader_hold) plus any EnvParams field as keyword overrides."""
-    static = {k: overrides.pop(k) for k in list(overrides) if k in EnvConfig.__dataclass_fields__}
+    static_keys = tuple(k for k in EnvConfig.__dataclass_fields__ if k != "scenario")
+    known = static_keys + tuple(DEFAULTS)
+    unknown = [k for k in overrides if k not in known]
+    if unknown:
+        raise ValueError(f"unknown env parameter {unknown[0]!r}{suggest(unknown[0], known)}")
+    static = {k: overrides.pop(k) for k in list(overrides) if k in static_keys}
+    static = {  # NumPy integers (np.arange grids) become the Python ints EnvConfig holds
+        k: int(v) if isinstance(v, numbers.Integral) and not isinstance(v, bool) else v
+        for k, v in static.items()
+    }
     config = EnvConfig(scenario=scenario, **static)
     return PursuitEnv(config, make_params(config, **overrides))
 

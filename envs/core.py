@@ -9,7 +9,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs import evader as evader_lib
-from envs.dynamics import Aircraft, Control, action_to_control, euler_substep
+from envs import prng
+from envs.dynamics import Aircraft, Control, action_to_control, arccos, euler_substep
+from envs.observation import geometry, observe
 from envs.obstacles import (
     PAPER_TRIES,
     Obstacles,
@@ -18,8 +20,7 @@ from envs.obstacles import (
     paper_layout,
     random_layout,
 )
-from envs.observation import geometry, observe
-from envs.params import EnvConfig, EnvParams
+from envs.params import PURSUER_START_Z, EnvConfig, EnvParams
 
 
 @struct.dataclass
@@ -77,29 +78,34 @@ def _d_obs(cfg: EnvConfig, p: Aircraft, obs: Obstacles) -> jax.Array:
     return nearest_distance(p.x, p.y, p.z, obs) if cfg.has_obstacles else jnp.float32(1.0e9)
 
 
-def _draw_pursuer(key, params: EnvParams) -> Aircraft:
-    k = jax.random.split(key, 5)
+# Independent uniform streams of the reset key (envs.prng; obstacles use OBSTACLE_STREAM).
+_EVADER_STREAM, _PURSUER_STREAM = 1, 2
+
+
+def _draw_pursuer(key, params: EnvParams, tries: int | None = None) -> Aircraft:
+    """The pursuer's start (fields scalars, or [tries] for `tries` independent draws)."""
+    shape = (tries,) if tries else ()
+    u = prng.uniform(key, 5 * (tries or 1), _PURSUER_STREAM).reshape((5,) + shape)
     deg = jnp.pi / 180.0
-    u = jax.random.uniform
     return Aircraft(
-        x=u(k[0], (), jnp.float32, -1000.0, 1000.0),
-        y=u(k[1], (), jnp.float32, -3000.0, -2000.0),
-        z=u(k[2], (), jnp.float32, 4500.0, 5500.0),
-        v=jnp.float32(250.0) * params.speed_scale,
-        gamma=u(k[3], (), jnp.float32, -30.0 * deg, 30.0 * deg),
-        psi=u(k[4], (), jnp.float32, -jnp.pi, jnp.pi),
+        x=prng.scale(u[0], -1000.0, 1000.0),
+        y=prng.scale(u[1], -3000.0, -2000.0),
+        z=prng.scale(u[2], PURSUER_START_Z[0], PURSUER_START_Z[1]),
+        v=jnp.full(u.shape[1:], 250.0, jnp.float32) * params.speed_scale,
+        gamma=prng.scale(u[3], -30.0 * deg, 30.0 * deg),
+        psi=prng.scale(u[4], -jnp.pi, jnp.pi),
     )
 
 
 def _draw_evader(key, params: EnvParams) -> Aircraft:
-    k_z, k_psi = jax.random.split(key)
+    u = prng.uniform(key, 2, _EVADER_STREAM)
     return Aircraft(
         x=jnp.float32(0.0),
         y=jnp.float32(0.0),
-        z=jax.random.uniform(k_z, (), jnp.float32, 4000.0, 6000.0),
+        z=prng.scale(u[0], 4000.0, 6000.0),
         v=jnp.float32(150.0) * params.speed_scale,
         gamma=jnp.float32(0.0),
-        psi=jax.random.uniform(k_psi, (), jnp.float32, -jnp.pi, jnp.pi),
+        psi=prng.scale(u[1], -jnp.pi, jnp.pi),
     )
 
 
@@ -110,9 +116,8 @@ def _xyz(ac: Aircraft) -> tuple:
 def _paper_start(key, cfg: EnvConfig, params: EnvParams, e: Aircraft):
     """spheres_paper: place the spheres around the evader, then redraw the pursuer (fixed
     tries) until it is outside every danger zone; a sphere still holding it is dropped."""
-    k_obs, k_p = jax.random.split(key)
-    obs = paper_layout(k_obs, cfg, params, _xyz(e))
-    tries = jax.vmap(lambda k: _draw_pursuer(k, params))(jax.random.split(k_p, PAPER_TRIES))
+    obs = paper_layout(key, cfg, params, _xyz(e))
+    tries = _draw_pursuer(key, params, PAPER_TRIES)
     d = nearest_distance(tries.x, tries.y, tries.z, obs)  # [tries]
     ok = d >= params.d_safe
     pick = jnp.where(jnp.any(ok), jnp.argmax(ok), PAPER_TRIES - 1)
@@ -121,16 +126,18 @@ def _paper_start(key, cfg: EnvConfig, params: EnvParams, e: Aircraft):
 
 
 def reset(cfg: EnvConfig, params: EnvParams, key: jax.Array) -> GameState:
-    """A fresh start drawn from `key` (every draw per env)."""
-    k_p, k_e, k_obs, k_state = jax.random.split(key, 4)
-    e = _draw_evader(k_e, params)
+    """A fresh start drawn from `key` (every draw per env). The aircraft and the obstacles
+    draw from separate uniform streams of `key` (envs.prng: one unrolled threefry hash per
+    two numbers); the state's own key is ``jax.random.split(key)[0]``."""
+    k_state = prng.split(key, 1)[0]
+    e = _draw_evader(key, params)
     if cfg.scenario == "spheres_paper" and cfg.max_obstacles > 0:
-        p, obs = _paper_start(k_obs, cfg, params, e)
+        p, obs = _paper_start(key, cfg, params, e)
     else:
-        p = _draw_pursuer(k_p, params)
+        p = _draw_pursuer(key, params)
         obs = Obstacles.empty(cfg.max_obstacles)
         if cfg.has_obstacles:
-            obs = random_layout(k_obs, cfg, params)
+            obs = random_layout(key, cfg, params)
             obs = deactivate_near(obs, _xyz(p), params.d_safe)
             obs = deactivate_near(obs, _xyz(e), params.d_safe)
     return GameState(
@@ -157,54 +164,92 @@ def outcome(cfg: EnvConfig, params: EnvParams, gs: GameState, terminal=None) -> 
     )  # fmt: skip
 
 
-def pursuit_reward(params: EnvParams, gs: GameState, info: StepInfo) -> jax.Array:
+def pursuit_reward(
+    params: EnvParams, gs: GameState, info: StepInfo, r_prev: jax.Array
+) -> jax.Array:
     """r = w_dist / (1 + (R/1000)^2) + w_angle (1 - (ATA + AA)/pi) + w_bound b, plus the
-    success bonus on capture and the crash penalty on a crash; b = -1 in the altitude band."""
+    success bonus on capture and the crash penalty on a crash; b = -1 in the altitude band.
+
+    Departure from DESIGN.md §2.5: a potential-based shaping term w_range (R_prev -
+    shaping_gamma R) / 1000 m (potential -R / 1000 m; Ng et al. 1999, so the optimal policy
+    is unchanged when shaping_gamma equals the learner's gamma) rewards closing the range;
+    the spec's terms alone saturate at long range and DDPG learned capture too slowly.
+    Set w_range = 0 for the spec's reward exactly."""
     r, cos_ata, cos_aa = geometry(gs.pursuer, gs.evader)
     z = gs.pursuer.z
     band = (z < params.z_floor + params.h_alt) | (z > params.z_ceiling - params.h_alt)
     shaped = (
         params.w_dist / (1.0 + (r / 1000.0) ** 2)
-        + params.w_angle * (1.0 - (jnp.arccos(cos_ata) + jnp.arccos(cos_aa)) / jnp.pi)
+        + params.w_angle * (1.0 - (arccos(cos_ata) + arccos(cos_aa)) / jnp.pi)
         - params.w_bound * band
     )
+    shaped = shaped + params.w_range * (r_prev - params.shaping_gamma * r) / 1000.0
     return shaped + params.success_bonus * info.success + params.crash_penalty * info.crash
+
+
+@struct.dataclass
+class _Advance:
+    """Carry of the sub-step loop: both aircraft, seconds into the step of the last live
+    sub-step, and whether an event ended the step (success / crash)."""
+
+    pursuer: Aircraft
+    evader: Aircraft
+    elapsed: jax.Array
+    done: jax.Array
+    success: jax.Array
+    crash: jax.Array
+
+
+def _where_aircraft(mask: jax.Array, new: Aircraft, old: Aircraft) -> Aircraft:
+    return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
 
 
 def advance(
     cfg: EnvConfig, params: EnvParams, gs: GameState, u_p: Control, u_e: Control
 ) -> tuple[GameState, jax.Array, jax.Array]:
     """Integrate both aircraft through the step's sub-steps, checking capture and crash at
-    each; the state freezes at the first event. Returns (state, success, crash)."""
+    each; the state freezes at the first event. Returns (state, success, crash).
+
+    The sub-steps run as a `lax.fori_loop`, which materialises the state between them: an
+    unrolled chain is duplicated by XLA's CPU fusion into every consumer of the end
+    state (each observation feature, each auto-reset select), about 2x slower overall."""
     h = params.dt / cfg.substeps
     s = params.speed_scale
-    p, e = gs.pursuer, gs.evader
-    done = success = crash = jnp.zeros((), bool)
-    elapsed = jnp.float32(0.0)
-    for k in range(cfg.substeps):
-        p2 = euler_substep(p, u_p, h, params.v_min * s, params.v_max_pursuer * s)
-        e2 = euler_substep(e, u_e, h, params.v_min * s, params.v_max_evader * s)
-        obs_k = gs.obstacles.moved(h * (k + 1))
-        d_obs = _d_obs(cfg, p2, obs_k)
+
+    def substep(k, carry: _Advance) -> _Advance:
+        t_k = h * (k + 1).astype(jnp.float32)  # time into the step at the sub-step's end
+        p2 = euler_substep(carry.pursuer, u_p, h, params.v_min * s, params.v_max_pursuer * s)
+        e2 = euler_substep(carry.evader, u_e, h, params.v_min * s, params.v_max_evader * s)
+        d_obs = _d_obs(cfg, p2, gs.obstacles.moved(t_k))
         crash_k = _crashed(p2.z, d_obs, params)
         r2 = jnp.sqrt((e2.x - p2.x) ** 2 + (e2.y - p2.y) ** 2 + (e2.z - p2.z) ** 2)
         capture_k = r2 <= params.d_success
-        live = ~done
-        p = jax.tree.map(lambda new, old: jnp.where(live, new, old), p2, p)
-        e = jax.tree.map(lambda new, old: jnp.where(live, new, old), e2, e)
-        elapsed = jnp.where(live, h * (k + 1), elapsed)
-        crash = crash | (live & crash_k)
-        success = success | (live & capture_k & ~crash_k)
-        done = done | crash_k | capture_k
-    gs = gs.replace(pursuer=p, evader=e, obstacles=gs.obstacles.moved(elapsed), t=gs.t + 1)
-    return gs, success, crash
+        live = ~carry.done
+        return _Advance(
+            pursuer=_where_aircraft(live, p2, carry.pursuer),
+            evader=_where_aircraft(live, e2, carry.evader),
+            elapsed=jnp.where(live, t_k, carry.elapsed),
+            done=carry.done | crash_k | capture_k,
+            success=carry.success | (live & capture_k & ~crash_k),
+            crash=carry.crash | (live & crash_k),
+        )
+
+    false = jnp.zeros((), bool)
+    start = _Advance(gs.pursuer, gs.evader, jnp.float32(0.0), false, false, false)
+    end = jax.lax.fori_loop(0, cfg.substeps, substep, start)
+    gs = gs.replace(
+        pursuer=end.pursuer, evader=end.evader, obstacles=gs.obstacles.moved(end.elapsed),
+        t=gs.t + 1,
+    )  # fmt: skip
+    return gs, end.success, end.crash
 
 
 def step(
     cfg: EnvConfig, params: EnvParams, gs: GameState, action: jax.Array
 ) -> tuple[GameState, jax.Array, jax.Array, StepInfo]:
     """One env step of dt seconds. Returns (next state, observation [OBS], reward, info)."""
-    key, k_evader = jax.random.split(gs.key)
+    key, k_evader = prng.split(gs.key, 2)
+    r_prev, _, _ = geometry(gs.pursuer, gs.evader)
     n_x, n_z, mu = action_to_control(
         action, (params.nx_lo, params.nx_hi), (params.nz_lo, params.nz_hi), params.mu_max
     )
@@ -216,7 +261,7 @@ def step(
     info = outcome(cfg, params, gs, terminal=(success, crash))
     info = info.replace(truncated=(gs.t >= params.max_steps) & ~info.terminated)
     obs = observe(cfg, params, gs.pursuer, gs.evader, gs.obstacles)
-    return gs, obs, pursuit_reward(params, gs, info), info
+    return gs, obs, pursuit_reward(params, gs, info, r_prev), info
 
 
 def initial_observation(cfg: EnvConfig, params: EnvParams, gs: GameState) -> jax.Array:

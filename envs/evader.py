@@ -8,7 +8,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from envs.dynamics import N_MANOEUVRES, Aircraft, Control, integrate, library
+from envs.dynamics import N_MANOEUVRES, Aircraft, Control, arccos, euler_substep, library, sin_cos
 from envs.obstacles import Obstacles, nearest_distance
 from envs.params import EnvConfig, EnvParams
 
@@ -19,14 +19,14 @@ def _broadcast(ac: Aircraft, n: int) -> Aircraft:
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), ac)
 
 
-def candidate_states(
-    ac: Aircraft, nx, nz, mu, dt, substeps: int, v_min, v_max
-) -> Aircraft:
-    """The aircraft after one full step under each library manoeuvre: fields [15]."""
-    return integrate(
-        _broadcast(ac, N_MANOEUVRES), Control.from_overloads(nx, nz, mu), dt, substeps,
-        v_min, v_max,
-    )  # fmt: skip
+def candidate_states(ac: Aircraft, nx, nz, mu, dt, substeps: int, v_min, v_max) -> Aircraft:
+    """The aircraft after one full step under each library manoeuvre: fields [15]. The
+    first sub-step is peeled off the loop: all 15 start from the same state, so XLA
+    computes its trigonometry once rather than 15 times."""
+    u = Control.from_overloads(nx, nz, mu)
+    h = dt / substeps
+    first = euler_substep(_broadcast(ac, N_MANOEUVRES), u, h, v_min, v_max)
+    return jax.lax.fori_loop(1, substeps, lambda _, a: euler_substep(a, u, h, v_min, v_max), first)
 
 
 def clearance(e: Aircraft, obs_next: Obstacles | None, params: EnvParams) -> jax.Array:
@@ -39,6 +39,7 @@ def clearance(e: Aircraft, obs_next: Obstacles | None, params: EnvParams) -> jax
 
 
 def _game_states(cfg: EnvConfig, params: EnvParams, pursuer: Aircraft, evader: Aircraft):
+    """(evader candidates, pursuer candidates) after one step under each manoeuvre [15]."""
     s = params.speed_scale
     nx, nz, mu = library()
     e = candidate_states(
@@ -48,31 +49,41 @@ def _game_states(cfg: EnvConfig, params: EnvParams, pursuer: Aircraft, evader: A
     p = candidate_states(
         pursuer, nx, nz, mu, params.dt, cfg.substeps, params.v_min * s, params.v_max_pursuer * s
     )
+    return e, p
+
+
+def flee_scores(p: Aircraft, e: Aircraft) -> jax.Array:
+    """min_j R(i, j) [m] for each evader manoeuvre i [15] (higher is better). The min runs
+    over R^2, then one sqrt per i (monotone and correctly rounded: the same result)."""
     dx = e.x[:, None] - p.x[None, :]  # [i evader, j pursuer]
     dy = e.y[:, None] - p.y[None, :]
     dz = e.z[:, None] - p.z[None, :]
-    return e, p, (dx, dy, dz)
+    return jnp.sqrt(jnp.min(dx**2 + dy**2 + dz**2, axis=1))
 
 
-def flee_scores(p: Aircraft, e: Aircraft, los) -> jax.Array:
-    """min_j R(i, j) [m] for each evader manoeuvre i [15] (higher is better)."""
-    dx, dy, dz = los
-    return jnp.min(jnp.sqrt(dx**2 + dy**2 + dz**2), axis=1)
+def _unit_velocity(ac: Aircraft) -> tuple[jax.Array, jax.Array, jax.Array]:
+    sg, cg = sin_cos(ac.gamma)
+    sp, cp = sin_cos(ac.psi)
+    return cg * sp, cg * cp, sg
 
 
-def advantage_scores(p: Aircraft, e: Aircraft, los) -> jax.Array:
+def advantage_scores(p: Aircraft, e: Aircraft) -> jax.Array:
     """-max_j S(i, j) for each evader manoeuvre i [15] (higher is better for the evader),
-    S = (1 - (ATA + AA) / pi) (1 + 1 / (1 + (R / 1000)^2))."""
-    dx, dy, dz = los
-    r = jnp.sqrt(dx**2 + dy**2 + dz**2)
-    inv_r = 1.0 / jnp.maximum(r, 1e-6)
-    pvx, pvy, pvz = p.velocity()
-    evx, evy, evz = e.velocity()
-    cos_ata = (pvx[None, :] * dx + pvy[None, :] * dy + pvz[None, :] * dz) * inv_r / p.v[None, :]
-    cos_aa = (evx[:, None] * dx + evy[:, None] * dy + evz[:, None] * dz) * inv_r / e.v[:, None]
-    ata = jnp.arccos(jnp.clip(cos_ata, -1.0, 1.0))
-    aa = jnp.arccos(jnp.clip(cos_aa, -1.0, 1.0))
-    s = (1.0 - (ata + aa) / jnp.pi) * (1.0 + 1.0 / (1.0 + (r / 1000.0) ** 2))
+    S = (1 - (ATA + AA) / pi) (1 + 1 / (1 + (R / 1000)^2)); ATA and AA are the angles of
+    the pursuer's and the evader's velocity (unit vectors) to the line of sight P->E.
+    Uses the polynomial float32 arccos (XLA's costs ~30 ns an element on CPU)."""
+    ux, uy, uz = _unit_velocity(p)
+    wx, wy, wz = _unit_velocity(e)
+    dx = e.x[:, None] - p.x[None, :]  # [i evader, j pursuer]
+    dy = e.y[:, None] - p.y[None, :]
+    dz = e.z[:, None] - p.z[None, :]
+    r2 = dx**2 + dy**2 + dz**2
+    inv_r = 1.0 / jnp.maximum(jnp.sqrt(r2), 1e-6)
+    cos_ata = (ux[None, :] * dx + uy[None, :] * dy + uz[None, :] * dz) * inv_r
+    cos_aa = (wx[:, None] * dx + wy[:, None] * dy + wz[:, None] * dz) * inv_r
+    ata = arccos(jnp.clip(cos_ata, -1.0, 1.0))
+    aa = arccos(jnp.clip(cos_aa, -1.0, 1.0))
+    s = (1.0 - (ata + aa) * (1.0 / jnp.pi)) * (1.0 + 1.0 / (1.0 + r2 * 1e-6))
     return -jnp.max(s, axis=1)
 
 
@@ -87,10 +98,10 @@ def game_choice(
     cfg: EnvConfig, params: EnvParams, pursuer: Aircraft, evader: Aircraft, obs: Obstacles | None
 ) -> jax.Array:
     """The matrix-game evader's manoeuvre index (int32 scalar) for `cfg.evader`."""
-    e, p, los = _game_states(cfg, params, pursuer, evader)
+    e, p = _game_states(cfg, params, pursuer, evader)
     score_fn = flee_scores if cfg.evader == "flee" else advantage_scores
     obs_next = None if obs is None else obs.moved(params.dt)
-    return filtered_choice(score_fn(p, e, los), clearance(e, obs_next, params))
+    return filtered_choice(score_fn(p, e), clearance(e, obs_next, params))
 
 
 def evader_control(
@@ -106,10 +117,11 @@ def evader_control(
     """The evader's control for this step and its (possibly new) manoeuvre index."""
     kind = cfg.evader
     if kind == "straight":
-        return Control(n_x=jnp.sin(evader.gamma), nz_cos=jnp.cos(evader.gamma), nz_sin=0.0), index
+        sg, cg = sin_cos(evader.gamma)
+        return Control(n_x=sg, nz_cos=cg, nz_sin=0.0), index
     if kind == "circle":
-        nz = jnp.cos(evader.gamma) / math.cos(CIRCLE_BANK)
-        return Control.from_overloads(jnp.sin(evader.gamma), nz, CIRCLE_BANK), index
+        sg, cg = sin_cos(evader.gamma)
+        return Control.from_overloads(sg, cg / math.cos(CIRCLE_BANK), CIRCLE_BANK), index
     if kind == "random":
         fresh = jax.random.randint(key, (), 0, N_MANOEUVRES, jnp.int32)
         index = jnp.where(t % cfg.evader_hold == 0, fresh, index)

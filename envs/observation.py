@@ -25,7 +25,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs.dynamics import Aircraft
+from envs.dynamics import Aircraft, sin_cos
 from envs.obstacles import CYLINDER, SPHERE, Obstacles, nearest_point_offset, surface_distance
 from envs.params import EnvConfig, EnvParams
 
@@ -70,13 +70,15 @@ def ego_features(p: Aircraft, e: Aircraft, params: EnvParams) -> jax.Array:
     """The ego block [E] for one pursuer-evader pair."""
     dx, dy, dz = e.x - p.x, e.y - p.y, e.z - p.z
     r, cos_ata, cos_aa = geometry(p, e)
-    sp, cp = jnp.sin(p.psi), jnp.cos(p.psi)
+    sp, cp = sin_cos(p.psi)
+    sgp, cgp = sin_cos(p.gamma)
+    sdg, cdg = sin_cos(e.gamma - p.gamma)
+    sdp, cdp = sin_cos(e.psi - p.psi)
     fwd, right = dx * sp + dy * cp, dx * cp - dy * sp
     horizontal = jnp.sqrt(dx**2 + dy**2)
-    dgam, dpsi = e.gamma - p.gamma, e.psi - p.psi
     feats = [
-        p.v / 400.0, jnp.sin(p.gamma), jnp.cos(p.gamma), sp, cp,
-        e.v / 400.0, jnp.sin(dgam), jnp.cos(dgam), jnp.sin(dpsi), jnp.cos(dpsi),
+        p.v / 400.0, sgp, cgp, sp, cp,
+        e.v / 400.0, sdg, cdg, sdp, cdp,
         jnp.minimum(r / 10000.0, 2.0) - 1.0,
         jnp.clip(jnp.log(jnp.maximum(r, 1.0) / params.d_success) / 5.0, -1.0, 2.0),
         _safe_div(dz, r), _safe_div(horizontal, r),
@@ -89,13 +91,15 @@ def ego_features(p: Aircraft, e: Aircraft, params: EnvParams) -> jax.Array:
 
 
 def nearest_first(d: jax.Array) -> jax.Array:
-    """Permutation matrix P [N, N] with P @ x sorting slots by d ascending (ties by slot
-    index). Built from pairwise comparisons: cheaper than a sort for N = 16 on CPU."""
+    """Slot order [N] that sorts d ascending, ties by slot index: order[k] is the slot at
+    position k. Built from pairwise comparisons (each slot's rank, then the inverse
+    permutation), which for N = 16 on CPU is cheaper than a sort or a permutation matmul."""
     n = d.shape[-1]
     idx = jnp.arange(n)
-    before = (d[None, :] < d[:, None]) | ((d[None, :] == d[:, None]) & (idx[None, :] < idx[:, None]))
+    earlier = idx[None, :] < idx[:, None]
+    before = (d[None, :] < d[:, None]) | ((d[None, :] == d[:, None]) & earlier)
     rank = jnp.sum(before, axis=1)  # rank[i]: position of slot i
-    return (rank[None, :] == idx[:, None]).astype(jnp.float32)
+    return jnp.sum(jnp.where(rank[None, :] == idx[:, None], idx[None, :], 0), axis=1)
 
 
 def obstacle_features(p: Aircraft, obs: Obstacles, params: EnvParams):
@@ -103,23 +107,24 @@ def obstacle_features(p: Aircraft, obs: Obstacles, params: EnvParams):
     d = surface_distance(p.x, p.y, p.z, obs)
     seen = obs.active & (d <= params.sensing_range)
     ox, oy, oz = nearest_point_offset(p.x, p.y, p.z, obs)
-    sp, cp = jnp.sin(p.psi), jnp.cos(p.psi)
+    sp, cp = sin_cos(p.psi)
     fwd, right = ox * sp + oy * cp, ox * cp - oy * sp
     pvx, pvy, pvz = p.velocity()
     norm = jnp.sqrt(ox**2 + oy**2 + oz**2)
     closing = _safe_div((pvx - obs.vx) * ox + (pvy - obs.vy) * oy + pvz * oz, norm)
     closing = jnp.where(norm > 1e-6, closing, 0.0)
-    feats = jnp.stack(
-        [
-            fwd / params.sensing_range, right / params.sensing_range, oz / params.sensing_range,
-            d / params.d_safe, obs.radius / 1000.0, obs.top / params.z_ceiling, closing / 400.0,
-            (obs.kind == SPHERE).astype(jnp.float32), (obs.kind == CYLINDER).astype(jnp.float32),
-        ],
-        axis=-1,
-    )  # fmt: skip
-    feats = jnp.where(seen[:, None], feats, 0.0)
-    perm = nearest_first(jnp.where(seen, d, jnp.inf))
-    return perm @ feats, perm @ seen.astype(jnp.float32)
+    cols = [
+        fwd / params.sensing_range, right / params.sensing_range, oz / params.sensing_range,
+        d / params.d_safe, obs.radius / 1000.0, obs.top / params.z_ceiling, closing / 400.0,
+        (obs.kind == SPHERE).astype(jnp.float32), (obs.kind == CYLINDER).astype(jnp.float32),
+    ]  # fmt: skip
+    # Zero the padding per column, stack, then gather whole rows nearest first with no
+    # elementwise work around the gather (XLA on CPU would fuse it in and slow the gather
+    # several-fold). Sensed slots sort first (finite keys): mask = position < number sensed.
+    feats = jnp.stack([jnp.where(seen, c, 0.0) for c in cols], axis=-1)
+    rows = feats[nearest_first(jnp.where(seen, d, jnp.inf))]
+    mask = jnp.arange(d.shape[-1]) < jnp.sum(seen)
+    return rows, mask.astype(jnp.float32)
 
 
 def observe(

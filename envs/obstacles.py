@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from envs import prng
+from envs.dynamics import sin_cos
 from envs.params import PAPER_SPHERES, EnvConfig, EnvParams
 
 SPHERE, CYLINDER = 0, 1
@@ -88,38 +90,31 @@ def nearest_distance(px, py, pz, obs: Obstacles) -> jax.Array:
 
 def nearest_point_offset(px, py, pz, obs: Obstacles):
     """Offset (dx, dy, dz) [m] from the point to the nearest surface point of each slot [N]."""
-    hx, hy = px - obs.cx, py - obs.cy
+    # Offsets are formed relative to the point (h * scale - h), not as a surface point
+    # minus the point, so that a point inside a cylinder's column gets exactly 0 rather
+    # than float32 rounding noise (which made its closing speed arbitrary).
+    hx, hy, hz = px - obs.cx, py - obs.cy, pz - obs.cz
     # sphere: the point of the surface on the ray from the centre
-    rs = jnp.sqrt(hx**2 + hy**2 + (pz - obs.cz) ** 2)
+    rs = jnp.sqrt(hx**2 + hy**2 + hz**2)
     scale = obs.radius / jnp.maximum(rs, 1e-6)
-    sx, sy, sz = obs.cx + hx * scale, obs.cy + hy * scale, obs.cz + (pz - obs.cz) * scale
     # cylinder: clamp into the solid column
     rh = jnp.sqrt(hx**2 + hy**2)
-    outside = rh > obs.radius
-    hscale = jnp.where(outside, obs.radius / jnp.maximum(rh, 1e-6), 1.0)
-    qx, qy = obs.cx + hx * hscale, obs.cy + hy * hscale
-    qz = jnp.minimum(pz, obs.top)
+    hscale = jnp.where(rh > obs.radius, obs.radius / jnp.maximum(rh, 1e-6), 1.0)
     is_sphere = obs.kind == SPHERE
-    return (
-        jnp.where(is_sphere, sx, qx) - px,
-        jnp.where(is_sphere, sy, qy) - py,
-        jnp.where(is_sphere, sz, qz) - pz,
-    )
+    k = jnp.where(is_sphere, scale, hscale) - 1.0
+    return hx * k, hy * k, jnp.where(is_sphere, hz * (scale - 1.0), jnp.minimum(pz, obs.top) - pz)
 
 
-def _uniform(key, shape, lo, hi):
-    return jax.random.uniform(key, shape, jnp.float32, lo, hi)
+OBSTACLE_STREAM = 3  # the uniform stream (envs.prng) of the reset key for obstacles
 
 
-def paper_layout(
-    key: jax.Array, cfg: EnvConfig, params: EnvParams, evader_xyz: tuple
-) -> Obstacles:
+def paper_layout(key: jax.Array, cfg: EnvConfig, params: EnvParams, evader_xyz: tuple) -> Obstacles:
     """The authors' 5 spheres, each uniform in its box. A sphere whose body holds the
     evader is redrawn in its box (PAPER_TRIES fixed tries), then deactivated."""
     n = cfg.max_obstacles
     k = min(n, PAPER_SPHERES)
     lo, hi = PAPER_BOXES[:k, 0::2], PAPER_BOXES[:k, 1::2]  # [k, 3]
-    u = jax.random.uniform(key, (PAPER_TRIES, k, 3), jnp.float32)
+    u = prng.uniform(key, PAPER_TRIES * k * 3, OBSTACLE_STREAM).reshape(PAPER_TRIES, k, 3)
     centres = lo + u * (hi - lo)  # [tries, k, 3]
     ex, ey, ez = evader_xyz
     radius = params.paper_radius
@@ -142,15 +137,12 @@ def paper_layout(
 def random_layout(key: jax.Array, cfg: EnvConfig, params: EnvParams) -> Obstacles:
     """Random layouts `spheres`, `cylinders`, `mixed` (even slots spheres, odd slots
     cylinders) and `dynamic` (spheres moving horizontally). Slots >= n_obstacles are
-    inactive; the caller deactivates those whose danger zone holds a start."""
+    inactive; the caller deactivates those whose danger zone holds a start. Each slot
+    draws only what its kind uses: centre x, y, then the sphere's centre height or the
+    cylinder's top, the radius in its kind's range, and (dynamic) speed and heading."""
     n = cfg.max_obstacles
-    k_xy, k_z, k_rs, k_rc, k_top, k_speed, k_dir = jax.random.split(key, 7)
-    cx = _uniform(k_xy, (n,), -6000.0, 6000.0)
-    cy = _uniform(jax.random.fold_in(k_xy, 1), (n,), -2000.0, 12000.0)
-    cz = _uniform(k_z, (n,), 2000.0, 9000.0)
-    r_sphere = _uniform(k_rs, (n,), params.sphere_radius_lo, params.sphere_radius_hi)
-    r_cyl = _uniform(k_rc, (n,), params.cylinder_radius_lo, params.cylinder_radius_hi)
-    top = _uniform(k_top, (n,), params.cylinder_top_lo, params.cylinder_top_hi)
+    dynamic = cfg.scenario == "dynamic"
+    u = prng.uniform(key, (6 if dynamic else 4) * n, OBSTACLE_STREAM).reshape(-1, n)
     slot = jnp.arange(n)
     if cfg.scenario == "cylinders":
         kind = jnp.full((n,), CYLINDER, jnp.int32)
@@ -160,17 +152,23 @@ def random_layout(key: jax.Array, cfg: EnvConfig, params: EnvParams) -> Obstacle
         kind = jnp.full((n,), SPHERE, jnp.int32)
     is_cyl = kind == CYLINDER
     vx = vy = jnp.zeros((n,), jnp.float32)
-    if cfg.scenario == "dynamic":
-        speed = _uniform(k_speed, (n,), params.obstacle_speed_lo, params.obstacle_speed_hi)
-        heading = _uniform(k_dir, (n,), -jnp.pi, jnp.pi)
-        vx, vy = speed * jnp.sin(heading), speed * jnp.cos(heading)
+    if dynamic:
+        speed = prng.scale(u[4], params.obstacle_speed_lo, params.obstacle_speed_hi)
+        sh, ch = sin_cos(prng.scale(u[5], -jnp.pi, jnp.pi))
+        vx, vy = speed * sh, speed * ch
     return Obstacles(
         kind=kind,
-        cx=cx,
-        cy=cy,
-        cz=jnp.where(is_cyl, 0.0, cz),
-        radius=jnp.where(is_cyl, r_cyl, r_sphere),
-        top=jnp.where(is_cyl, top, 0.0),
+        cx=prng.scale(u[0], -6000.0, 6000.0),
+        cy=prng.scale(u[1], -2000.0, 12000.0),
+        cz=jnp.where(is_cyl, 0.0, prng.scale(u[2], 2000.0, 9000.0)),
+        radius=jnp.where(
+            is_cyl,
+            prng.scale(u[3], params.cylinder_radius_lo, params.cylinder_radius_hi),
+            prng.scale(u[3], params.sphere_radius_lo, params.sphere_radius_hi),
+        ),
+        top=jnp.where(
+            is_cyl, prng.scale(u[2], params.cylinder_top_lo, params.cylinder_top_hi), 0.0
+        ),
         vx=vx,
         vy=vy,
         active=slot < params.n_obstacles,

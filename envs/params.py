@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +20,9 @@ from flax import struct
 SCENARIOS = ("pursuit", "spheres_paper", "spheres", "cylinders", "mixed", "dynamic")
 EVADERS = ("flee", "advantage", "straight", "circle", "random")
 PAPER_SPHERES = 5
+# The pursuer's start altitudes [m] (DESIGN.md §2.1, drawn in envs.core): they must lie
+# outside the altitude danger band, or an episode could start in danger.
+PURSUER_START_Z = (4500.0, 5500.0)
 # Curriculum levels (n_obstacles, speed_scale) in the `mixed` scenario (paper §4.2).
 CURRICULUM = ((2, 0.6), (4, 0.8), (8, 1.0), (12, 1.0))
 
@@ -75,6 +79,8 @@ class EnvParams:
     w_dist: jax.Array
     w_angle: jax.Array
     w_bound: jax.Array
+    w_range: jax.Array
+    shaping_gamma: jax.Array
     success_bonus: jax.Array
     crash_penalty: jax.Array
 
@@ -109,10 +115,12 @@ DEFAULTS: dict[str, float] = {
     "cylinder_top_hi": 12000.0,
     "obstacle_speed_lo": 30.0,
     "obstacle_speed_hi": 80.0,
-    "w_dist": 1.0,
-    "w_angle": 0.5,
+    "w_dist": 0.5,
+    "w_angle": 0.25,
     "w_bound": 1.0,
-    "success_bonus": 100.0,
+    "w_range": 1.0,
+    "shaping_gamma": 0.99,
+    "success_bonus": 200.0,
     "crash_penalty": -250.0,
 }
 _INT_FIELDS = ("n_obstacles", "max_steps")
@@ -183,6 +191,17 @@ def validate_params(cfg: EnvConfig, values: dict[str, float]) -> None:
             f"n_obstacles={values['n_obstacles']!r} must be in [0, {limit}] for scenario "
             f"{cfg.scenario!r} with max_obstacles={cfg.max_obstacles}"
         )
+    z_lo, z_hi = PURSUER_START_Z
+    if values["z_floor"] + values["h_alt"] > z_lo:
+        raise ValueError(
+            f"z_floor + h_alt = {values['z_floor'] + values['h_alt']!r} must be <= {z_lo} m "
+            "(the lowest pursuer start), else an episode can start in the altitude danger band"
+        )
+    if values["z_ceiling"] - values["h_alt"] < z_hi:
+        raise ValueError(
+            f"z_ceiling - h_alt = {values['z_ceiling'] - values['h_alt']!r} must be >= {z_hi} m "
+            "(the highest pursuer start), else an episode can start in the altitude danger band"
+        )
     if not 0 < values["mu_max"] < math.pi / 2:
         raise ValueError(f"mu_max={values['mu_max']!r} must be in (0, pi/2)")
     if values["obstacle_speed_lo"] < 0:
@@ -200,7 +219,7 @@ def make_params(cfg: EnvConfig, **overrides: float) -> EnvParams:
         raise ValueError(f"unknown env parameter {k!r}{suggest(k, DEFAULTS)}")
     values = {**DEFAULTS, **SCENARIO_DEFAULTS[cfg.scenario], **overrides}
     for key, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):  # NumPy scalars too
             raise ValueError(f"{key}={value!r} must be a number")
     validate_params(cfg, values)
     fields = {
