@@ -360,9 +360,10 @@ def test_capture_between_step_ends_is_detected(step_fn):
     np.testing.assert_allclose(gs2.pursuer.y, 125.0, atol=0.05)  # frozen at the sub-step
     np.testing.assert_allclose(gs2.evader.y, 375.0, atol=0.05)
     np.testing.assert_allclose(info.l, math.tanh(math.log(250.0 / 300.0)), atol=1e-3)
-    # the success bonus is paid exactly once: the same step without it pays 100 less
+    # the success bonus is paid exactly once: the same step without it pays the bonus less
     no_bonus = step(params.replace(success_bonus=jnp.float32(0.0)), gs, action)[2]
-    np.testing.assert_allclose(float(reward) - float(no_bonus), float(params.success_bonus), atol=1e-4)
+    bonus = float(params.success_bonus)
+    np.testing.assert_allclose(float(reward) - float(no_bonus), bonus, atol=1e-4)
     assert int(gs2.t) == 1
     # the observation describes the frozen state (range feature 10: min(R / 10 km, 2) - 1)
     np.testing.assert_allclose(obs[10], 250.0 / 10000.0 - 1.0, atol=1e-4)
