@@ -43,6 +43,7 @@ def write_json(path: pathlib.Path, obj) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     with os.fdopen(fd, "w") as f:
         json.dump(obj, f, indent=2)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 

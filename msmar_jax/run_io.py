@@ -66,6 +66,7 @@ def save_run(run_dir, cfg: pipeline.PipelineConfig, epsilon: float, params: dict
     fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=".config.json.")
     with os.fdopen(fd, "w") as f:
         f.write(blob)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, run_dir / "config.json")
     with ocp.StandardCheckpointer() as ckpt:
         ckpt.save(run_dir / "params", params, force=True)
