@@ -1,4 +1,4 @@
-"""Plot curves.json of experiments/train_eval.py: python experiments/plot_curves.py CURVES_JSON OUT_PNG"""
+"""Plot curves.json of train_eval.py: plot_curves.py CURVES_JSON OUT_PNG."""
 
 import json
 import sys
