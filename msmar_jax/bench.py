@@ -404,9 +404,15 @@ def _child_argv(args) -> list[str]:
 
 def run(args) -> int:
     if args.what == "train":
-        print("msmar bench: error: 'bench train' is not available yet (only 'bench env')",
-              file=sys.stderr)  # fmt: skip
-        return 2
+        from msmar_jax import bench_train
+
+        seeds = (1, 2) if args.quick else (1, 16)
+        report = bench_train.bench_train(seed_counts=seeds, chunks=1 if args.quick else 3)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            bench_train.print_table(report)
+        return 0
     if args.devices < 1 or args.repeats < 1 or args.loop_budget <= 0 or args.vec_budget <= 0:
         print("msmar bench: error: --devices and --repeats must be >= 1 and the budgets > 0",
               file=sys.stderr)  # fmt: skip
