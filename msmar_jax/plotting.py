@@ -413,6 +413,7 @@ def plot_episode(trace: EpisodeTrace, path, *, d_safe: float = 1000.0, z_floor: 
     try:
         with os.fdopen(fd, "wb") as f:
             fig.savefig(f, format="png")
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
