@@ -8,13 +8,17 @@ fresh start from a fresh key carried in the game state. All game state lives in
 
 from __future__ import annotations
 
+import contextlib
+import io
 import numbers
 
 import jax
 import jax.numpy as jnp
-from brax.envs import base as brax_base
-from brax.envs import register_environment
-from brax.envs.wrappers.training import Wrapper
+
+with contextlib.redirect_stdout(io.StringIO()):  # brax prints "Failed to import warp"
+    from brax.envs import base as brax_base
+    from brax.envs import register_environment
+    from brax.envs.wrappers.training import Wrapper
 
 from envs import core
 from envs.observation import observation_size
