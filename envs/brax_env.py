@@ -111,9 +111,7 @@ def _restart_done(
             lambda a, b: _where_done(done, a, b), fresh.pipeline_state, stepped.pipeline_state
         ),
         obs=_where_done(done, fresh.obs, stepped.obs),
-        metrics=jax.tree.map(
-            lambda a, b: _where_done(done, a, b), fresh.metrics, stepped.metrics
-        ),
+        metrics=jax.tree.map(lambda a, b: _where_done(done, a, b), fresh.metrics, stepped.metrics),
     )
 
 

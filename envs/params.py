@@ -181,8 +181,10 @@ def validate_params(cfg: EnvConfig, values: dict[str, float]) -> None:
     for key in _INT_FIELDS:
         if float(values[key]) != int(values[key]):
             raise ValueError(f"{key}={values[key]!r} must be an integer")
-    limit = min(cfg.max_obstacles, PAPER_SPHERES) if cfg.scenario == "spheres_paper" else (
-        cfg.max_obstacles
+    limit = (
+        min(cfg.max_obstacles, PAPER_SPHERES)
+        if cfg.scenario == "spheres_paper"
+        else (cfg.max_obstacles)
     )
     if cfg.scenario == "pursuit":
         limit = 0
@@ -223,8 +225,7 @@ def make_params(cfg: EnvConfig, **overrides: float) -> EnvParams:
             raise ValueError(f"{key}={value!r} must be a number")
     validate_params(cfg, values)
     fields = {
-        k: jnp.asarray(v, jnp.int32 if k in _INT_FIELDS else jnp.float32)
-        for k, v in values.items()
+        k: jnp.asarray(v, jnp.int32 if k in _INT_FIELDS else jnp.float32) for k, v in values.items()
     }
     return EnvParams(**fields)
 

@@ -189,11 +189,12 @@ def evaluate_methods(
     epsilon: float,
     scenario: str | None = None,
     evader: str | None = None,
+    block: int = 0,
 ):
     """Per-seed aggregates of pursuit_only and msmar on the same held-out keys."""
     env = envs.make(scenario or cfg.eval_scenario, evader=evader or cfg.eval_evader)
     p_actor, r_actor = cfg.pursuit.actor(), cfg.recovery.ddpg.actor()
-    keys = evaluate.eval_keys(cfg.eval_episodes)
+    keys = evaluate.eval_keys(cfg.eval_episodes, block)  # block 0: the held-out test keys
     max_steps = int(env.params.max_steps)
 
     def pursuit_only(p_params):

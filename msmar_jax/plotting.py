@@ -72,15 +72,26 @@ class ObstacleSet:
         radius = _as_float("radius", self.radius, 1)
         top = _as_float("top", self.top, 1)
         active = np.asarray(self.active, dtype=bool)
-        for name, a in (("centre", centre), ("radius", radius), ("top", top),
-                        ("velocity", velocity), ("active", active)):
+        for name, a in (
+            ("centre", centre),
+            ("radius", radius),
+            ("top", top),
+            ("velocity", velocity),
+            ("active", active),
+        ):
             _check_len(name, a, n, "kind")
         if centre.shape[1] != 3:
             raise ValueError(f"centre must have shape [N, 3], got {centre.shape}")
         if velocity.shape[1] != 2:
             raise ValueError(f"velocity must have shape [N, 2], got {velocity.shape}")
-        for name, a in (("kind", kind.astype(np.int64)), ("centre", centre), ("radius", radius),
-                        ("top", top), ("velocity", velocity), ("active", active)):
+        for name, a in (
+            ("kind", kind.astype(np.int64)),
+            ("centre", centre),
+            ("radius", radius),
+            ("top", top),
+            ("velocity", velocity),
+            ("active", active),
+        ):
             object.__setattr__(self, name, a)
 
 
@@ -113,8 +124,9 @@ class EpisodeTrace:
         t_len = pursuer.shape[0]
         evader = _as_float("evader", self.evader, 2)
         if evader.shape != pursuer.shape:
-            raise ValueError(f"evader has shape {evader.shape}, expected {pursuer.shape} "
-                             "(from pursuer)")
+            raise ValueError(
+                f"evader has shape {evader.shape}, expected {pursuer.shape} (from pursuer)"
+            )
         fields = {"pursuer": pursuer, "evader": evader}
         for name in ("range_m", "g"):
             a = _as_float(name, getattr(self, name), 1)
@@ -137,8 +149,9 @@ class EpisodeTrace:
         obstacles = self.obstacles
         if not isinstance(obstacles, ObstacleSet):  # e.g. a jax struct with the same fields
             try:
-                obstacles = ObstacleSet(**{f.name: getattr(obstacles, f.name)
-                                           for f in dataclasses.fields(ObstacleSet)})
+                obstacles = ObstacleSet(
+                    **{f.name: getattr(obstacles, f.name) for f in dataclasses.fields(ObstacleSet)}
+                )
             except AttributeError as e:
                 raise ValueError(f"obstacles must be an ObstacleSet: {e}") from None
         fields["obstacles"] = obstacles
@@ -151,8 +164,11 @@ class EpisodeTrace:
 def _revolve(cx: float, cy: float, rho: np.ndarray, z: np.ndarray):
     """Surface of revolution about the vertical axis at (cx, cy): X, Y, Z each [P, _N_THETA]."""
     theta = np.linspace(0.0, 2.0 * np.pi, _N_THETA)
-    return (cx + rho[:, None] * np.cos(theta), cy + rho[:, None] * np.sin(theta),
-            np.broadcast_to(z[:, None], (z.shape[0], theta.shape[0])))
+    return (
+        cx + rho[:, None] * np.cos(theta),
+        cy + rho[:, None] * np.sin(theta),
+        np.broadcast_to(z[:, None], (z.shape[0], theta.shape[0])),
+    )
 
 
 def _sphere_profile(cz: float, r: float):
@@ -214,8 +230,9 @@ def _equal_limits(ax, lo: np.ndarray, hi: np.ndarray) -> None:
     ax.set_box_aspect(tuple(span), zoom=1.18)
 
 
-def _draw_3d(ax, trace: EpisodeTrace, d_safe: float, z_floor: float, z_ceiling: float,
-             h_alt: float) -> list:
+def _draw_3d(
+    ax, trace: EpisodeTrace, d_safe: float, z_floor: float, z_ceiling: float, h_alt: float
+) -> list:
     """Draw trajectories and obstacles into a 3D axes [km]; return legend handles."""
     km = 1e-3
     obs = trace.obstacles
@@ -224,9 +241,13 @@ def _draw_3d(ax, trace: EpisodeTrace, d_safe: float, z_floor: float, z_ceiling: 
     ax.computed_zorder = False  # draw order below: zones, bodies, arrows, trajectories on top
     elev, azim = 24.0, -62.0
     ax.view_init(elev=elev, azim=azim)
-    eye = np.array([np.cos(np.radians(elev)) * np.cos(np.radians(azim)),
-                    np.cos(np.radians(elev)) * np.sin(np.radians(azim)),
-                    np.sin(np.radians(elev))])
+    eye = np.array(
+        [
+            np.cos(np.radians(elev)) * np.cos(np.radians(azim)),
+            np.cos(np.radians(elev)) * np.sin(np.radians(azim)),
+            np.sin(np.radians(elev)),
+        ]
+    )
 
     pts = [trace.pursuer, trace.evader]
     idx = np.flatnonzero(obs.active)
@@ -254,28 +275,77 @@ def _draw_3d(ax, trace: EpisodeTrace, d_safe: float, z_floor: float, z_ceiling: 
     for zb in (z_floor + h_alt, z_ceiling - h_alt):
         if lo[2] - 0.5 <= zb * km <= hi[2] + 0.5:
             xx, yy = np.meshgrid([lo[0], hi[0]], [lo[1], hi[1]])
-            ax.plot_surface(xx, yy, np.full_like(xx, zb * km), color="tab:brown", alpha=0.10,
-                            linewidth=0, shade=False, zorder=0)
+            ax.plot_surface(
+                xx,
+                yy,
+                np.full_like(xx, zb * km),
+                color="tab:brown",
+                alpha=0.10,
+                linewidth=0,
+                shade=False,
+                zorder=0,
+            )
             band = True
     if band:
-        handles.append(Patch(color="tab:brown", alpha=0.3,
-                             label=f"altitude band (±{h_alt:.0f} m of floor/ceiling)"))
+        handles.append(
+            Patch(
+                color="tab:brown",
+                alpha=0.3,
+                label=f"altitude band (±{h_alt:.0f} m of floor/ceiling)",
+            )
+        )
     for x, y, z in zones:
-        ax.plot_surface(x * km, y * km, z * km, color=_C_DANGER, alpha=0.07, linewidth=0,
-                        shade=False, antialiased=False, zorder=1)
+        ax.plot_surface(
+            x * km,
+            y * km,
+            z * km,
+            color=_C_DANGER,
+            alpha=0.07,
+            linewidth=0,
+            shade=False,
+            antialiased=False,
+            zorder=1,
+        )
     for x, y, z in bodies:
-        ax.plot_surface(x * km, y * km, z * km, color=_C_BODY, alpha=0.55, linewidth=0,
-                        shade=True, antialiased=False, zorder=2)
+        ax.plot_surface(
+            x * km,
+            y * km,
+            z * km,
+            color=_C_BODY,
+            alpha=0.55,
+            linewidth=0,
+            shade=True,
+            antialiased=False,
+            zorder=2,
+        )
     if len(idx):
         handles.append(Patch(color=_C_BODY, alpha=0.7, label="obstacle"))
         handles.append(Patch(color=_C_DANGER, alpha=0.2, label=f"danger zone (+{d_safe:.0f} m)"))
     for base, delta in arrows:
         b, d = base * km, delta * km
-        ax.quiver(b[0], b[1], b[2], d[0], d[1], d[2], color=_C_MOVING, linewidth=1.5,
-                  arrow_length_ratio=0.15, zorder=3)
+        ax.quiver(
+            b[0],
+            b[1],
+            b[2],
+            d[0],
+            d[1],
+            d[2],
+            color=_C_MOVING,
+            linewidth=1.5,
+            arrow_length_ratio=0.15,
+            zorder=3,
+        )
     if arrows:
-        handles.append(Line2D([], [], color=_C_MOVING, marker=">", markersize=5,
-                              label=f"obstacle motion over {duration:.0f} s"))
+        handles.append(
+            Line2D(
+                [],
+                [],
+                color=_C_MOVING,
+                marker=">",
+                markersize=5,
+                label=f"obstacle motion over {duration:.0f} s",
+            )
+        )
 
     p, e = trace.pursuer * km, trace.evader * km
     if t_len > 1:
@@ -284,28 +354,48 @@ def _draw_3d(ax, trace: EpisodeTrace, d_safe: float, z_floor: float, z_ceiling: 
         colours = rec[1:].astype(np.int64)
         palette = np.array([[0.12, 0.47, 0.71, 1.0], [1.0, 0.50, 0.05, 1.0]])
         widths = np.where(rec[1:], 3.4, 2.2)
-        ax.add_collection3d(Line3DCollection(segs, colors=palette[colours], linewidths=widths,
-                                             zorder=5))
+        ax.add_collection3d(
+            Line3DCollection(segs, colors=palette[colours], linewidths=widths, zorder=5)
+        )
         ax.plot(e[:, 0], e[:, 1], e[:, 2], color=_C_EVADER, linewidth=2.2, zorder=5)
     handles.append(Line2D([], [], color=_C_PURSUER, linewidth=2.2, label="pursuer"))
     if trace.recovery is not None and trace.recovery[1:].any():
-        handles.append(Line2D([], [], color=_C_RECOVERY, linewidth=3.4,
-                              label="pursuer (recovery policy)"))
+        handles.append(
+            Line2D([], [], color=_C_RECOVERY, linewidth=3.4, label="pursuer (recovery policy)")
+        )
     handles.append(Line2D([], [], color=_C_EVADER, linewidth=2.2, label="evader"))
 
     _, end_marker = _outcome(trace)
     for q, c in ((p, _C_PURSUER), (e, _C_EVADER)):
         ax.scatter(*q[0], color=c, marker="o", s=40, edgecolors="k", depthshade=False, zorder=6)
-    ax.scatter(*e[-1], color=_C_EVADER, marker="s", s=30, edgecolors="k", depthshade=False,
-               zorder=6)
-    ax.scatter(*p[-1], color="gold" if end_marker == "*" else "k", marker=end_marker,
-               s=220 if end_marker == "*" else 90, edgecolors="k", depthshade=False, zorder=7)
-    handles.append(Line2D([], [], color="0.5", marker="o", linestyle="", markeredgecolor="k",
-                          label="start"))
+    ax.scatter(
+        *e[-1], color=_C_EVADER, marker="s", s=30, edgecolors="k", depthshade=False, zorder=6
+    )
+    ax.scatter(
+        *p[-1],
+        color="gold" if end_marker == "*" else "k",
+        marker=end_marker,
+        s=220 if end_marker == "*" else 90,
+        edgecolors="k",
+        depthshade=False,
+        zorder=7,
+    )
+    handles.append(
+        Line2D([], [], color="0.5", marker="o", linestyle="", markeredgecolor="k", label="start")
+    )
     end_label = {"*": "capture", "X": "crash", "s": "end"}[end_marker]
-    handles.append(Line2D([], [], color="gold" if end_marker == "*" else "k", marker=end_marker,
-                          markersize=12 if end_marker == "*" else 8, linestyle="",
-                          markeredgecolor="k", label=end_label))
+    handles.append(
+        Line2D(
+            [],
+            [],
+            color="gold" if end_marker == "*" else "k",
+            marker=end_marker,
+            markersize=12 if end_marker == "*" else 8,
+            linestyle="",
+            markeredgecolor="k",
+            label=end_label,
+        )
+    )
 
     _equal_limits(ax, lo, hi)
     ax.set_xlabel("x east [km]", labelpad=6)
@@ -315,8 +405,15 @@ def _draw_3d(ax, trace: EpisodeTrace, d_safe: float, z_floor: float, z_ceiling: 
     return handles
 
 
-def plot_episode(trace: EpisodeTrace, path, *, d_safe: float = 1000.0, z_floor: float = 1000.0,
-                 z_ceiling: float = 12000.0, h_alt: float = 500.0) -> pathlib.Path:
+def plot_episode(
+    trace: EpisodeTrace,
+    path,
+    *,
+    d_safe: float = 1000.0,
+    z_floor: float = 1000.0,
+    z_ceiling: float = 12000.0,
+    h_alt: float = 500.0,
+) -> pathlib.Path:
     """Write a PNG of one episode to path (atomically, parents created); return the path.
 
     Top: 3D trajectories [km] with active obstacles and their d_safe [m] danger zones.
@@ -337,21 +434,37 @@ def plot_episode(trace: EpisodeTrace, path, *, d_safe: float = 1000.0, z_floor: 
     n_panels = 3 if has_risk else 2
     fig = Figure(figsize=(9.0, 12.0 if has_risk else 10.5), dpi=100)
     FigureCanvasAgg(fig)
-    outer = fig.add_gridspec(2, 1, height_ratios=[4.6, 1.25 * n_panels], left=0.09, right=0.78,
-                             top=0.88, bottom=0.05, hspace=0.12)
+    outer = fig.add_gridspec(
+        2,
+        1,
+        height_ratios=[4.6, 1.25 * n_panels],
+        left=0.09,
+        right=0.78,
+        top=0.88,
+        bottom=0.05,
+        hspace=0.12,
+    )
     gs = outer[1].subgridspec(n_panels, 1, hspace=0.22)
     ax3 = fig.add_subplot(outer[0], projection="3d")
     handles = _draw_3d(ax3, trace, d_safe, z_floor, z_ceiling, h_alt)
     box = outer[0].get_position(fig)
     ax3.set_position([0.0, box.y0 - 0.025, 1.0, box.height + 0.045])
-    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.955), ncol=4,
-               fontsize=8, framealpha=0.85)
+    fig.legend(
+        handles=handles,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 0.955),
+        ncol=4,
+        fontsize=8,
+        framealpha=0.85,
+    )
 
     outcome, _ = _outcome(trace)
     cap = np.flatnonzero(trace.range_m <= D_CAPTURE)
-    summary = [f"{outcome}" + (f" at {time[cap[0]]:.1f} s" if len(cap) else ""),
-               f"min range {trace.range_m.min():.0f} m",
-               f"danger steps {int(danger.sum())}/{max(t_len - 1, 0)}"]
+    summary = [
+        f"{outcome}" + (f" at {time[cap[0]]:.1f} s" if len(cap) else ""),
+        f"min range {trace.range_m.min():.0f} m",
+        f"danger steps {int(danger.sum())}/{max(t_len - 1, 0)}",
+    ]
     if trace.recovery is not None:
         summary.append(f"recovery steps {int(rec.sum())}")
     heading = (trace.title + "\n" if trace.title else "") + "  ·  ".join(summary)
@@ -362,8 +475,13 @@ def plot_episode(trace: EpisodeTrace, path, *, d_safe: float = 1000.0, z_floor: 
         ax.sharex(axes[0])
     ax_r, ax_g = axes[0], axes[1]
     ax_r.plot(time, trace.range_m * 1e-3, color="k", linewidth=1.3, label="range")
-    ax_r.axhline(D_CAPTURE * 1e-3, color="goldenrod", linestyle="--", linewidth=1.2,
-                 label=f"capture {D_CAPTURE:.0f} m")
+    ax_r.axhline(
+        D_CAPTURE * 1e-3,
+        color="goldenrod",
+        linestyle="--",
+        linewidth=1.2,
+        label=f"capture {D_CAPTURE:.0f} m",
+    )
     ax_r.set_ylabel("range [km]")
     ax_r.set_ylim(bottom=0.0)
 
@@ -379,11 +497,17 @@ def plot_episode(trace: EpisodeTrace, path, *, d_safe: float = 1000.0, z_floor: 
 
     if has_risk:
         ax_k = axes[2]
-        ax_k.plot(time, trace.risk, color="tab:purple", linewidth=1.3,
-                  label=r"risk $\mathrm{max}_k\,D_k$")
+        ax_k.plot(
+            time, trace.risk, color="tab:purple", linewidth=1.3, label=r"risk $\mathrm{max}_k\,D_k$"
+        )
         if trace.epsilon is not None:
-            ax_k.axhline(trace.epsilon, color="tab:purple", linestyle="--", linewidth=1.0,
-                         label=rf"$\epsilon$ = {trace.epsilon:g}")
+            ax_k.axhline(
+                trace.epsilon,
+                color="tab:purple",
+                linestyle="--",
+                linewidth=1.0,
+                label=rf"$\epsilon$ = {trace.epsilon:g}",
+            )
         ax_k.set_ylabel("risk")
         if np.nanmin(trace.risk) >= 0 and np.nanmax(trace.risk) <= 1:
             ax_k.set_ylim(-0.03, 1.03)
@@ -397,13 +521,26 @@ def plot_episode(trace: EpisodeTrace, path, *, d_safe: float = 1000.0, z_floor: 
             lo, hi = ax.get_ylim()
             ax.set_ylim(lo - 0.1 * (hi - lo), hi)
             for a, b in _runs(rec):
-                ax.axvspan((a - 1) * trace.dt, b * trace.dt, ymin=0.0, ymax=0.06,
-                           color=_C_RECOVERY, alpha=0.9, linewidth=0)
+                ax.axvspan(
+                    (a - 1) * trace.dt,
+                    b * trace.dt,
+                    ymin=0.0,
+                    ymax=0.06,
+                    color=_C_RECOVERY,
+                    alpha=0.9,
+                    linewidth=0,
+                )
         ax.grid(True, alpha=0.3)
         ax.tick_params(labelsize=8)
         ax.set_xlim(time[0], max(time[-1], trace.dt))
-        ax.legend(handles=h, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7,
-                  framealpha=0.85, borderaxespad=0.0)
+        ax.legend(
+            handles=h,
+            loc="upper left",
+            bbox_to_anchor=(1.01, 1.0),
+            fontsize=7,
+            framealpha=0.85,
+            borderaxespad=0.0,
+        )
     for ax in axes[:-1]:
         ax.tick_params(labelbottom=False)
     axes[-1].set_xlabel("time [s]")

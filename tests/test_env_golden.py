@@ -48,15 +48,22 @@ def test_action_to_control(golden):
 def test_sphere_and_cylinder_distance(golden):
     s = golden["sphere_distance"]
     p, c = np.asarray(s["point"]), np.asarray(s["centre"])
-    got = sphere_distance(*(jnp.asarray(p[:, i]) for i in range(3)),
-                          *(jnp.asarray(c[:, i]) for i in range(3)), jnp.asarray(s["radius"]))
+    got = sphere_distance(
+        *(jnp.asarray(p[:, i]) for i in range(3)),
+        *(jnp.asarray(c[:, i]) for i in range(3)),
+        jnp.asarray(s["radius"]),
+    )
     # |p - c| up to ~2e4 m in float32: ~2e-3 m rounding
     np.testing.assert_allclose(np.asarray(got), s["distance"], rtol=0, atol=1e-2)
     cy = golden["cylinder_distance"]
     p, ax = np.asarray(cy["point"]), np.asarray(cy["axis_xy"])
-    got = cylinder_distance(*(jnp.asarray(p[:, i]) for i in range(3)), jnp.asarray(ax[:, 0]),
-                            jnp.asarray(ax[:, 1]), jnp.asarray(cy["radius"]),
-                            jnp.asarray(cy["top"]))
+    got = cylinder_distance(
+        *(jnp.asarray(p[:, i]) for i in range(3)),
+        jnp.asarray(ax[:, 0]),
+        jnp.asarray(ax[:, 1]),
+        jnp.asarray(cy["radius"]),
+        jnp.asarray(cy["top"]),
+    )
     np.testing.assert_allclose(np.asarray(got), cy["distance"], rtol=0, atol=1e-2)
 
 

@@ -14,7 +14,8 @@ D_SAFE, Z_FLOOR, Z_CEILING, H_ALT = 1000.0, 1000.0, 12000.0, 500.0
 def _failure_margin(p: np.ndarray, obs: ObstacleSet, t: np.ndarray) -> np.ndarray:
     """NumPy g (DESIGN §2.4) for positions p [T, 3] [m] at times t [T] [s] -> [T]."""
     c = obs.centre[None] + np.concatenate(
-        [obs.velocity[None] * t[:, None, None], np.zeros((len(t), len(obs.kind), 1))], axis=-1)
+        [obs.velocity[None] * t[:, None, None], np.zeros((len(t), len(obs.kind), 1))], axis=-1
+    )
     rel = p[:, None, :] - c
     d_sph = np.linalg.norm(rel, axis=-1) - obs.radius
     horiz = np.hypot(rel[..., 0], rel[..., 1]) - obs.radius
@@ -23,9 +24,17 @@ def _failure_margin(p: np.ndarray, obs: ObstacleSet, t: np.ndarray) -> np.ndarra
     d = np.where(obs.kind == 0, d_sph, d_cyl)
     d_obs = np.where(obs.active, d, np.inf).min(axis=1)
     z = p[:, 2]
-    return np.max(np.stack([np.full_like(z, -1.0), (D_SAFE - d_obs) / D_SAFE,
-                            (Z_FLOOR + H_ALT - z) / H_ALT, (z - Z_CEILING + H_ALT) / H_ALT]),
-                  axis=0)
+    return np.max(
+        np.stack(
+            [
+                np.full_like(z, -1.0),
+                (D_SAFE - d_obs) / D_SAFE,
+                (Z_FLOOR + H_ALT - z) / H_ALT,
+                (z - Z_CEILING + H_ALT) / H_ALT,
+            ]
+        ),
+        axis=0,
+    )
 
 
 def synthetic_trace(t_len: int = 200, dt: float = 0.25) -> EpisodeTrace:
@@ -34,8 +43,9 @@ def synthetic_trace(t_len: int = 200, dt: float = 0.25) -> EpisodeTrace:
     rng = np.random.default_rng(0)
     kind = np.zeros(n, int)
     kind[[3, 9]] = 1
-    centre = np.column_stack([rng.uniform(-6e3, 6e3, n), rng.uniform(-2e3, 12e3, n),
-                              rng.uniform(2e3, 9e3, n)])
+    centre = np.column_stack(
+        [rng.uniform(-6e3, 6e3, n), rng.uniform(-2e3, 12e3, n), rng.uniform(2e3, 9e3, n)]
+    )
     centre[0] = (300.0, 5000.0, 5200.0)  # close to the pursuer's path: danger, no crash
     centre[8] = (-2500.0, 6600.0, 6000.0)  # off the path
     radius = np.where(kind == 0, rng.uniform(400, 800, n), rng.uniform(300, 700, n))
@@ -51,16 +61,26 @@ def synthetic_trace(t_len: int = 200, dt: float = 0.25) -> EpisodeTrace:
     evader = np.column_stack([600 * np.sin(t / 10), 9000 + 15 * t, 6000 + 200 * np.sin(t / 7)])
     frac = (t / t[-1])[:, None]
     start = np.array([0.0, 0.0, 5000.0])
-    weave = np.column_stack([1500 * np.sin(np.pi * frac[:, 0]), np.zeros(t_len),
-                             -600 * np.sin(2 * np.pi * frac[:, 0])])
+    weave = np.column_stack(
+        [1500 * np.sin(np.pi * frac[:, 0]), np.zeros(t_len), -600 * np.sin(2 * np.pi * frac[:, 0])]
+    )
     pursuer = start + (evader[-1] - np.array([0, 150, 0]) - start) * frac + weave
     range_m = np.linalg.norm(pursuer - evader, axis=1)
     g = _failure_margin(pursuer, obs, t)
     risk = 1 / (1 + np.exp(-6 * (g + 0.3)))
     recovery = risk > 0.5
-    return EpisodeTrace(pursuer=pursuer, evader=evader, range_m=range_m, g=g, dt=dt,
-                        obstacles=obs, recovery=recovery, risk=risk, epsilon=0.5,
-                        title="synthetic pursuit")
+    return EpisodeTrace(
+        pursuer=pursuer,
+        evader=evader,
+        range_m=range_m,
+        g=g,
+        dt=dt,
+        obstacles=obs,
+        recovery=recovery,
+        risk=risk,
+        epsilon=0.5,
+        title="synthetic pursuit",
+    )
 
 
 def test_plot_episode_writes_png_atomically(tmp_path):
@@ -87,8 +107,14 @@ def test_plot_episode_minimal_trace(tmp_path):
     obs = dataclasses.replace(trace.obstacles, active=np.zeros(16, bool))
     g = trace.g.copy()
     g[-1] = 1.0
-    trace = EpisodeTrace(pursuer=trace.pursuer, evader=trace.evader,
-                         range_m=trace.range_m + 5000.0, g=g, dt=trace.dt, obstacles=obs)
+    trace = EpisodeTrace(
+        pursuer=trace.pursuer,
+        evader=trace.evader,
+        range_m=trace.range_m + 5000.0,
+        g=g,
+        dt=trace.dt,
+        obstacles=obs,
+    )
     out = plot_episode(trace, tmp_path / "minimal.png")
     assert matplotlib.image.imread(out).shape[0] > 500
     assert sorted(p.name for p in tmp_path.iterdir()) == ["minimal.png"]

@@ -1,0 +1,65 @@
+"""Choose the switch threshold epsilon of a trained run on a validation key stream
+(evaluation block 2, disjoint from the held-out test keys of block 0 and from training),
+then evaluate the chosen epsilon on the test keys.
+
+    python experiments/epsilon_sweep.py runs/full --eps=-0.3,-0.2,-0.1,0.0,0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+import sys
+
+VALIDATION_BLOCK = 2
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir", type=pathlib.Path)
+    ap.add_argument("--eps", default="-0.3,-0.2,-0.1,0.0,0.1")
+    ap.add_argument("--episodes", type=int, default=256)
+    args = ap.parse_args(argv)
+    try:
+        grid = [float(x) for x in args.eps.split(",")]
+    except ValueError:
+        print(f"epsilon_sweep: error: --eps must be comma-separated numbers, got {args.eps!r}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+
+    from train_eval import write_json
+
+    from msmar_jax import evaluate, pipeline, run_io
+
+    cfg, trained_eps, params = run_io.load_run(args.run_dir)
+    val_cfg = dataclasses.replace(cfg, eval_episodes=args.episodes)
+    rows = []
+    for eps in grid:
+        _, ms = pipeline.evaluate_methods(
+            val_cfg, params["pursuit"], params["disc"], params["recovery"], eps,
+            block=VALIDATION_BLOCK,
+        )  # fmt: skip
+        summ = evaluate.summarise(ms)
+        rows.append({"epsilon": eps, "metrics": summ})
+        print(f"validation eps={eps:+.2f}: " + "  ".join(
+            f"{k}={summ[k]['mean']:.3f}" for k in
+            ("success_rate", "zero_danger_rate", "reach_avoid_rate", "crash_rate")))  # fmt: skip
+    best = max(rows, key=lambda r: r["metrics"]["reach_avoid_rate"]["mean"])["epsilon"]
+    po, ms = pipeline.evaluate_methods(
+        cfg, params["pursuit"], params["disc"], params["recovery"], best
+    )
+    test = {
+        "method": "msmar", "seeds": cfg.seeds, "episodes": cfg.eval_episodes,
+        "epsilon": best, "trained_with_epsilon": trained_eps,
+        "metrics": evaluate.summarise(ms),
+        "msmar_minus_pursuit_only": evaluate.paired(ms, po),
+    }  # fmt: skip
+    write_json(args.run_dir / "epsilon_sweep.json", {"validation": rows, "test": test})
+    print(f"chosen on validation: epsilon={best:+.2f}; test: " + "  ".join(
+        f"{k}={v['mean']:.3f}" for k, v in test["metrics"].items()))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
