@@ -28,6 +28,12 @@ PROFILES = {
         "recovery_chunks_per_level": 8,
         "eval_episodes": 512,
     },
+    "long": {
+        "seeds": 8,
+        "pursuit_chunks": 130,
+        "recovery_chunks_per_level": 12,
+        "eval_episodes": 512,
+    },
     "full": {
         "seeds": 8,
         "pursuit_chunks": 90,
