@@ -44,6 +44,18 @@ class PipelineConfig:
     eval_evader: str = "flee"
     eval_episodes: int = 512
 
+    def __post_init__(self):
+        if self.pursuit_demo not in ("lead", "random"):
+            raise ValueError(f"pursuit_demo={self.pursuit_demo!r} must be 'lead' or 'random'")
+        for key in ("seeds", "chunk_steps", "eval_episodes"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"{key}={getattr(self, key)!r} must be >= 1")
+        bad = [lv for lv in self.levels if not 0 <= lv < len(envs.CURRICULUM)]
+        if bad or not self.levels:
+            raise ValueError(
+                f"levels={self.levels!r}: each must be in [0, {len(envs.CURRICULUM) - 1}]"
+            )
+
 
 def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
