@@ -294,30 +294,8 @@ def _draw_3d(
                 label=f"altitude band (±{h_alt:.0f} m of floor/ceiling)",
             )
         )
-    for x, y, z in zones:
-        ax.plot_surface(
-            x * km,
-            y * km,
-            z * km,
-            color=_C_DANGER,
-            alpha=0.07,
-            linewidth=0,
-            shade=False,
-            antialiased=False,
-            zorder=1,
-        )
-    for x, y, z in bodies:
-        ax.plot_surface(
-            x * km,
-            y * km,
-            z * km,
-            color=_C_BODY,
-            alpha=0.55,
-            linewidth=0,
-            shade=True,
-            antialiased=False,
-            zorder=2,
-        )
+    _draw_surfaces(ax, zones, km, color=_C_DANGER, alpha=0.07, shade=False, zorder=1)
+    _draw_surfaces(ax, bodies, km, color=_C_BODY, alpha=0.55, shade=True, zorder=2)
     if len(idx):
         handles.append(Patch(color=_C_BODY, alpha=0.7, label="obstacle"))
         handles.append(Patch(color=_C_DANGER, alpha=0.2, label=f"danger zone (+{d_safe:.0f} m)"))
@@ -557,3 +535,12 @@ def plot_episode(
             os.unlink(tmp)
         raise
     return path
+
+
+def _draw_surfaces(ax, meshes, km: float, *, color, alpha: float, shade: bool, zorder: int):
+    """Draw each (x, y, z) mesh [m] as a surface in km."""
+    for x, y, z in meshes:
+        ax.plot_surface(
+            x * km, y * km, z * km, color=color, alpha=alpha, linewidth=0, shade=shade,
+            antialiased=False, zorder=zorder,
+        )  # fmt: skip
