@@ -1,7 +1,7 @@
 PY := .venv/bin/python
 VENV_STAMP := .venv/.installed
 
-.PHONY: install test lint bench demo clean
+.PHONY: install test lint bench bench-train demo reference clean
 
 $(VENV_STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -21,9 +21,19 @@ lint: $(VENV_STAMP)
 bench: $(VENV_STAMP)
 	$(PY) -m msmar_jax bench env
 
+bench-train: $(VENV_STAMP)
+	$(PY) -m msmar_jax bench train
+
+# The main job: a quick-profile MSMAR training + evaluation (a fresh runs/demo), then
+# the picture of one evaluation episode (runs/demo/render.png).
 demo: $(VENV_STAMP)
-	$(PY) -m msmar_jax demo --out runs/demo
-	$(PY) experiments/train_eval.py --profile quick --out runs/quick
+	rm -rf runs/demo
+	$(PY) -m msmar_jax train experiments/configs/msmar.toml --profile quick --out runs/demo
+	$(PY) -m msmar_jax render runs/demo
+
+# The scripted reference pursuers' table and picture (runs/reference/).
+reference: $(VENV_STAMP)
+	$(PY) -m msmar_jax demo --out runs/reference
 
 clean:
 	rm -rf .venv runs .pytest_cache

@@ -28,34 +28,31 @@ def main(argv=None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
 
-    from train_eval import write_json
-
     from msmar_jax import evaluate, pipeline, run_io
 
-    cfg, trained_eps, params = run_io.load_run(args.run_dir)
+    cfg, params = run_io.load_run(args.run_dir)
+    trained_eps = cfg.epsilon
     val_cfg = dataclasses.replace(cfg, eval_episodes=args.episodes)
     rows = []
     for eps in grid:
-        _, ms = pipeline.evaluate_methods(
-            val_cfg, params["pursuit"], params["disc"], params["recovery"], eps,
-            block=VALIDATION_BLOCK,
-        )  # fmt: skip
+        ms = pipeline.evaluate_policy(val_cfg, params, "combined", epsilon=eps,
+                                      block=VALIDATION_BLOCK)  # fmt: skip
         summ = evaluate.summarise(ms)
         rows.append({"epsilon": eps, "metrics": summ})
         print(f"validation eps={eps:+.2f}: " + "  ".join(
             f"{k}={summ[k]['mean']:.3f}" for k in
             ("success_rate", "zero_danger_rate", "reach_avoid_rate", "crash_rate")))  # fmt: skip
     best = max(rows, key=lambda r: r["metrics"]["reach_avoid_rate"]["mean"])["epsilon"]
-    po, ms = pipeline.evaluate_methods(
-        cfg, params["pursuit"], params["disc"], params["recovery"], best
-    )
+    po, ms = pipeline.evaluate_methods(cfg, params, best)
     test = {
         "method": "msmar", "seeds": cfg.seeds, "episodes": cfg.eval_episodes,
         "epsilon": best, "trained_with_epsilon": trained_eps,
         "metrics": evaluate.summarise(ms),
         "msmar_minus_pursuit_only": evaluate.paired(ms, po),
     }  # fmt: skip
-    write_json(args.run_dir / "epsilon_sweep.json", {"validation": rows, "test": test})
+    run_io.write_json_atomic(
+        args.run_dir / "epsilon_sweep.json", {"validation": rows, "test": test}
+    )
     print(f"chosen on validation: epsilon={best:+.2f}; test: " + "  ".join(
         f"{k}={v['mean']:.3f}" for k, v in test["metrics"].items()))  # fmt: skip
     return 0

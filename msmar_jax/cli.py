@@ -12,8 +12,11 @@ import importlib
 import sys
 
 COMMANDS = {
+    "train": ("msmar_jax.train_cmd", "train a method for N seeds (checkpointed, --resume)"),
+    "evaluate": ("msmar_jax.evaluate_cmd", "evaluate a run directory on held-out episodes"),
+    "render": ("msmar_jax.render_cmd", "draw one evaluation episode of a run"),
     "bench": ("msmar_jax.bench", "throughput benchmarks (env, train)"),
-    "demo": ("msmar_jax.demo", "the main job: reference pursuers, or a quick training"),
+    "demo": ("msmar_jax.demo", "the scripted reference pursuers' table and picture"),
 }
 
 
@@ -21,9 +24,33 @@ class UsageError(Exception):
     """A bad argument or configuration value: reported in one line, exit status 2."""
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr (exit status 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def int_in(lo: int, hi: int | None = None):
+    """argparse type: an integer in [lo, hi) (hi None: no upper bound)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < lo or (hi is not None and value >= hi):
+            bound = f">= {lo}" if hi is None else f"in [{lo}, {hi})"
+            raise argparse.ArgumentTypeError(f"{value} must be {bound}")
+        return value
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="msmar", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = Parser(prog="msmar", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=Parser)  # fmt: skip
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text)
         importlib.import_module(module).add_arguments(p)
@@ -33,11 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from msmar_jax.trainer import TrainingFailure
+
     try:
         return int(importlib.import_module(args.module).run(args) or 0)
     except (UsageError, ValueError) as exc:
         print(f"msmar {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except TrainingFailure as exc:
+        print(f"msmar {args.command}: error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -12,6 +12,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from msmar_jax import checks
+from msmar_jax.encoders import ENCODER_KINDS
 from msmar_jax.networks import Actor, Critic
 
 Metrics = dict[str, jax.Array]
@@ -31,11 +33,43 @@ class DDPGConfig:
     encoder: str | None = None
     max_obstacles: int = 16
 
+    def __post_init__(self):
+        checks.at_least(self, 1, "actor_hidden", "critic_hidden", "batch_size", "envs_per_seed")
+        checks.at_least(self, 1, "updates_per_step")
+        checks.at_least(self, self.batch_size, "buffer_capacity")
+        checks.at_least(self, 0, "max_obstacles")
+        checks.in_range(self, "max_grad_norm", 0.0, float("inf"), lo_open=True)
+        checks.one_of(self, "encoder", (None, *ENCODER_KINDS))
+
     def actor(self, action_size: int = 3) -> Actor:
         return Actor(self.actor_hidden, action_size, self.max_obstacles, self.encoder)
 
     def critic(self) -> Critic:
         return Critic(self.critic_hidden, self.max_obstacles, self.encoder)
+
+
+@dataclasses.dataclass(frozen=True)
+class HyperConfig:
+    """The config-file form of `Hyper` (plain floats, range-checked); `.make()` gives the
+    traced pytree."""
+
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3
+    tau: float = 0.005
+    noise_std: float = 0.2
+    gamma: float = 0.99
+    epsilon: float = 0.0
+
+    def __post_init__(self):
+        for name in ("actor_lr", "critic_lr"):
+            checks.in_range(self, name, 0.0, float("inf"), lo_open=True)
+        checks.in_range(self, "tau", 0.0, 1.0, lo_open=True)
+        checks.in_range(self, "noise_std", 0.0, 10.0)
+        checks.in_range(self, "gamma", 0.0, 1.0, hi_open=True)
+        checks.in_range(self, "epsilon", -1.0, 1.0)
+
+    def make(self) -> Hyper:
+        return Hyper.make(**dataclasses.asdict(self))
 
 
 @struct.dataclass

@@ -16,13 +16,12 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
-import json
-import os
 import pathlib
-import tempfile
 import time
 
 import numpy as np
+
+from msmar_jax.cli import int_in
 
 DEFAULT_EPISODES = 1000
 TRACE_HORIZON = 8
@@ -57,20 +56,6 @@ TRACE_ROW = ROWS[5]  # drawn; its episode is chosen from the two rows before it
 TRACE_FROM = (ROWS[3], ROWS[4])
 
 
-def _int_in(lo: int, hi: int | None):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-        if value < lo or (hi is not None and value >= hi):
-            bound = f">= {lo}" if hi is None else f"in [{lo}, {hi})"
-            raise argparse.ArgumentTypeError(f"{value} must be {bound}")
-        return value
-
-    return parse
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out",
@@ -80,12 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--episodes",
-        type=_int_in(1, None),
+        type=int_in(1, None),
         default=DEFAULT_EPISODES,
         help=f"episodes per row (default {DEFAULT_EPISODES})",
     )
     parser.add_argument(
-        "--seed", type=_int_in(0, 2**32), default=0, help="evaluation seed (default 0)"
+        "--seed", type=int_in(0, 2**32), default=0, help="evaluation seed (default 0)"
     )
 
 
@@ -131,21 +116,6 @@ def _table_line(row: Row, nums: dict) -> str:
         f"{pct(nums['zero_danger_rate']):>8} {pct(nums['crash_rate']):>7} "
         f"{('-' if t is None else f'{t:.1f}'):>9}"
     )
-
-
-def _write_json_atomic(path: pathlib.Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o644)  # mkstemp creates 0600
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # --------------------------------------------------------------------------- rows
@@ -206,15 +176,7 @@ def _draw_trace(row: Row, result, index: int, title: str, path: pathlib.Path) ->
     decide = jax.jit(jax.vmap(lambda s: reference.shield_decision(cfg, params, s, row.horizon)))
     _, pick, lead_worst = jax.device_get(decide(acted_in))
     overridden = np.asarray(pick) != 0
-    obs = jax.tree.map(lambda a: np.asarray(a[0]), trace.states.obstacles)
-    obstacles = ObstacleSet(
-        kind=obs.kind,
-        centre=np.stack([obs.cx, obs.cy, obs.cz], axis=-1),
-        radius=obs.radius,
-        top=obs.top,
-        velocity=np.stack([obs.vx, obs.vy], axis=-1),
-        active=obs.active,
-    )
+    obstacles = ObstacleSet.from_env(jax.tree.map(lambda a: a[0], trace.states.obstacles))
     episode = EpisodeTrace(
         pursuer=np.asarray(trace.pursuer)[:n],
         evader=np.asarray(trace.evader)[:n],
@@ -313,6 +275,8 @@ def run(args: argparse.Namespace) -> int:
         "trajectory": trajectory,
         "wall_s": round(elapsed, 1),
     }
-    _write_json_atomic(out / "demo.json", payload)
+    from msmar_jax.run_io import write_json_atomic
+
+    write_json_atomic(out / "demo.json", payload)
     print(f"wrote {out / 'demo.json'} and {picture} ({elapsed:.0f} s)", flush=True)
     return 0

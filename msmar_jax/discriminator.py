@@ -18,7 +18,8 @@ import optax
 from flax import struct
 
 import envs
-from msmar_jax import targets
+from msmar_jax import checks, targets
+from msmar_jax.encoders import ENCODER_KINDS
 from msmar_jax.networks import MLP, ObsTorso
 
 LOSSES = ("mse", "bce")
@@ -42,10 +43,13 @@ class DiscriminatorConfig:
     max_obstacles: int = 16
 
     def __post_init__(self):
-        if self.n_heads < 1:
-            raise ValueError(f"discriminator.n_heads={self.n_heads!r} must be >= 1")
-        if self.loss not in LOSSES:
-            raise ValueError(f"discriminator.loss={self.loss!r} must be one of {LOSSES}")
+        checks.at_least(self, 1, "n_heads", "hidden", "rollout_envs", "rollout_steps")
+        checks.at_least(self, 1, "batch_size", "fit_steps")
+        checks.at_least(self, 0, "max_obstacles")
+        checks.in_range(self, "rollout_noise", 0.0, 10.0)
+        checks.in_range(self, "lr", 0.0, float("inf"), lo_open=True)
+        checks.one_of(self, "loss", LOSSES)
+        checks.one_of(self, "encoder", (None, *ENCODER_KINDS))
 
     def model(self) -> Discriminator:
         return Discriminator(self.hidden, self.n_heads, self.max_obstacles, self.encoder)

@@ -124,3 +124,84 @@ def paired(per_seed_a: list[dict], per_seed_b: list[dict]) -> dict[str, dict]:
         d = stats.paired_difference([s[name] for s in per_seed_a], [s[name] for s in per_seed_b])
         out[name] = {"mean": d.mean, "ci95": [d.lo, d.hi]}
     return out
+
+
+def method_record(method: str, per_seed: list[dict], episodes: int) -> dict:
+    """One method's evaluation: the DESIGN.md §4 object (method, seeds, episodes, metrics
+    as mean and ci95) plus each seed's aggregates under per_seed."""
+    return {"method": method, "seeds": len(per_seed), "episodes": episodes,
+            "metrics": summarise(per_seed), "per_seed": per_seed}  # fmt: skip
+
+
+def schema_record(record: dict) -> dict:
+    """Exactly the §4 `evaluate --json` object: method, seeds, episodes and, per metric,
+    {"mean", "ci95"} (a success time with no success anywhere is null: JSON has no inf)."""
+    metrics = {
+        name: {"mean": record["metrics"][name]["mean"], "ci95": record["metrics"][name]["ci95"]}
+        for name in METRICS
+    }
+    return {"method": record["method"], "seeds": record["seeds"],
+            "episodes": record["episodes"], "metrics": metrics}  # fmt: skip
+
+
+def _interval(m: dict) -> str:
+    mean, (lo, hi) = m["mean"], m["ci95"]
+    if mean is None or not np.isfinite(mean):
+        return "inf"
+    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def format_table(records: list[dict], paired_diff: dict | None = None) -> str:
+    """A readable table: one row per metric, one column per method (mean [95% CI])."""
+    head = f"{'metric':<18}" + "".join(f"{r['method']:>26}" for r in records)
+    if paired_diff is not None:
+        head += f"{'paired difference':>26}"
+    lines = [head]
+    for name in METRICS:
+        line = f"{name:<18}" + "".join(f"{_interval(r['metrics'][name]):>26}" for r in records)
+        if paired_diff is not None:
+            line += f"{_interval(paired_diff[name]) if name in paired_diff else '':>26}"
+        lines.append(line)
+    r0 = records[0]
+    lines.append(f"({r0['seeds']} seeds x {r0['episodes']} held-out episodes; mean over seeds "
+                 "with a 95% Student-t interval)")  # fmt: skip
+    return "\n".join(lines)
+
+
+def trace_episode(env: envs.PursuitEnv, params: envs.EnvParams, act, key: jax.Array,
+                  max_steps: int) -> dict:  # fmt: skip
+    """One episode's path for a picture: `act(obs [1, OBS], g [1]) -> (action [1, 3],
+    recovery [1], risk [1])`. Returns host arrays over states t = 0..T (T the episode's
+    steps): pursuer, evader [T+1, 3] [m], range, g, risk (of state t; NaN at T),
+    recovery (the step ending at state t was the recovery policy's), and the start
+    state's obstacles."""
+    state = env.reset(key, params)
+
+    def xyz(a):
+        return jnp.stack([a.x, a.y, a.z])
+
+    def body(carry, _):
+        state, done = carry
+        action, rec, risk = act(state.obs[None], state.metrics["g"][None])
+        stepped = env.step(state, action[0], params)
+        new = jax.tree.map(lambda n, o: jnp.where(done, o, n), stepped, state)
+        gs = new.pipeline_state
+        row = {"pursuer": xyz(gs.pursuer), "evader": xyz(gs.evader), "range": new.metrics["range"],
+               "g": new.metrics["g"], "rec": rec[0], "risk": risk[0], "live": ~done,
+               "success": new.metrics["success"], "crash": new.metrics["crash"]}  # fmt: skip
+        return (new, done | (stepped.done > 0)), row
+
+    _, rows = jax.lax.scan(body, (state, jnp.bool_(False)), None, max_steps)
+    rows, gs0 = jax.device_get((rows, state.pipeline_state))
+    n = int(np.sum(rows["live"]))  # steps taken
+    return {
+        "pursuer": np.vstack([np.asarray(xyz(gs0.pursuer))[None], rows["pursuer"][:n]]),
+        "evader": np.vstack([np.asarray(xyz(gs0.evader))[None], rows["evader"][:n]]),
+        "range": np.concatenate([[float(state.metrics["range"])], rows["range"][:n]]),
+        "g": np.concatenate([[float(state.metrics["g"])], rows["g"][:n]]),
+        "risk": np.concatenate([rows["risk"][:n], [np.nan]]),
+        "recovery": np.concatenate([[False], rows["rec"][:n]]),
+        "obstacles": gs0.obstacles,
+        "success": bool(rows["success"][n - 1] > 0) if n else False,
+        "crash": bool(rows["crash"][n - 1] > 0) if n else False,
+    }

@@ -9,52 +9,94 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 
 import envs
 from envs import reference
-from msmar_jax import ddpg, discriminator, evaluate, pursuit, recovery, replay
+from msmar_jax import checks, ddpg, discriminator, evaluate, pursuit, recovery, replay
+
+METHODS = ("msmar",)  # the baselines of DESIGN.md §3.6 are not implemented yet
+PURSUIT_DEMOS = ("lead", "random")
+RECOVERY_DEMOS = ("shield", "random")
+SHIELD_HORIZON = 5  # look-ahead of the scripted shield that demonstrates escapes
 
 
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
-    """Budgets are scan steps of all envs of a run (env steps = steps x envs_per_seed)."""
+    """One training run of every seed: the three stages, their budgets and the evaluation.
+    Budgets are chunks of `chunk_steps` scan steps of all envs of a run (env steps per
+    chunk = chunk_steps x envs_per_seed). Defaults are the 'full' profile of
+    experiments/configs/msmar.toml."""
 
+    method: str = "msmar"
     seeds: int = 8
     chunk_steps: int = 250
+    checkpoint_every: int = 10  # chunks between checkpoints (stage ends always save)
     pursuit_evader: str = "flee"
     pursuit: ddpg.DDPGConfig = ddpg.DDPGConfig(max_obstacles=0, envs_per_seed=8, updates_per_step=4)
-    pursuit_hyper: tuple = ()
+    pursuit_hyper: ddpg.HyperConfig = ddpg.HyperConfig()
     pursuit_warmup_chunks: int = 3
-    pursuit_demo: str = (
-        "lead"  # warm-up actions: "lead" (scripted lead pursuit + noise) or "random"
-    )
-    pursuit_chunks: int = 100
+    pursuit_demo: str = "lead"  # warm-up actions: scripted lead pursuit + noise, or "random"
+    pursuit_chunks: int = 130
     train_scenario: str = "mixed"
     levels: tuple[int, ...] = (0, 1, 2, 3)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig()
     recovery: recovery.RecoveryConfig = recovery.RecoveryConfig()
-    recovery_hyper: tuple = (("gamma", 0.95), ("epsilon", 0.0))
+    recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(gamma=0.95, epsilon=-0.1)
     recovery_warmup_chunks: int = 1
-    recovery_chunks_per_level: int = 10
+    recovery_demo: str = "random"  # warm-up recovery actions: "shield" + noise, or "random"
+    recovery_chunks_per_level: int = 12
     eval_scenario: str = "spheres_paper"
     eval_evader: str = "flee"
     eval_episodes: int = 512
+    eval_pursuit_evaders: tuple[str, ...] = ("straight", "flee", "advantage")
 
     def __post_init__(self):
-        if self.pursuit_demo not in ("lead", "random"):
-            raise ValueError(f"pursuit_demo={self.pursuit_demo!r} must be 'lead' or 'random'")
-        for key in ("seeds", "chunk_steps", "eval_episodes"):
-            if getattr(self, key) < 1:
-                raise ValueError(f"{key}={getattr(self, key)!r} must be >= 1")
+        checks.one_of(self, "method", METHODS)
+        checks.one_of(self, "pursuit_demo", PURSUIT_DEMOS)
+        checks.one_of(self, "recovery_demo", RECOVERY_DEMOS)
+        checks.at_least(self, 1, "seeds", "chunk_steps", "checkpoint_every", "eval_episodes")
+        checks.at_least(self, 1, "pursuit_warmup_chunks", "recovery_warmup_chunks")
+        checks.at_least(self, 0, "pursuit_chunks", "recovery_chunks_per_level")
+        checks.one_of(self, "pursuit_evader", envs.EVADERS)
+        checks.one_of(self, "eval_evader", envs.EVADERS)
+        checks.one_of(self, "eval_scenario", envs.SCENARIOS)
+        checks.one_of(self, "train_scenario", tuple(s for s in envs.SCENARIOS if s != "pursuit"))
+        for e in self.eval_pursuit_evaders:
+            if e not in envs.EVADERS:
+                raise ValueError(f"eval_pursuit_evaders: {e!r} must be one of {envs.EVADERS}")
         bad = [lv for lv in self.levels if not 0 <= lv < len(envs.CURRICULUM)]
         if bad or not self.levels:
             raise ValueError(
                 f"levels={self.levels!r}: each must be in [0, {len(envs.CURRICULUM) - 1}]"
             )
+        if self.pursuit.max_obstacles != 0 or self.pursuit.encoder is not None:
+            raise ValueError("pursuit.max_obstacles must be 0 and pursuit.encoder none "
+                             "(the pursuit policy sees the ego features only)")  # fmt: skip
+        if self.disc.max_obstacles != self.recovery.ddpg.max_obstacles:
+            raise ValueError(
+                f"disc.max_obstacles={self.disc.max_obstacles} must equal "
+                f"recovery.ddpg.max_obstacles={self.recovery.ddpg.max_obstacles} (one env)"
+            )
+
+    @property
+    def epsilon(self) -> float:
+        return self.recovery_hyper.epsilon
+
+    def pursuit_env(self) -> envs.PursuitEnv:
+        return envs.make("pursuit", evader=self.pursuit_evader, max_obstacles=0)
+
+    def train_env(self) -> envs.PursuitEnv:
+        return envs.make(self.train_scenario, evader=self.eval_evader,
+                         max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
+
+    def eval_env(self, scenario: str | None = None, evader: str | None = None):
+        """The evaluation env (obstacle slots as in training, also where none are active,
+        so every policy reads the same observation layout)."""
+        return envs.make(scenario or self.eval_scenario, evader=evader or self.eval_evader,
+                         max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
 
 
 def log(msg: str) -> None:
@@ -70,40 +112,43 @@ def _rate(m, key):
     return jnp.sum(m[key]) / jnp.maximum(jnp.sum(m["episodes"]), 1)
 
 
-def train_pursuit(cfg: PipelineConfig):
-    """Stage 1: pursuit DDPG in `pursuit` without obstacles. Returns (learner [S], curve)."""
-    env = envs.make("pursuit", evader=cfg.pursuit_evader, max_obstacles=0)
-    hyper = ddpg.Hyper.make(**dict(cfg.pursuit_hyper)).stack(cfg.seeds)
-    runner = jax.jit(jax.vmap(lambda k: pursuit.init_runner(k, env, cfg.pursuit, env.params)))(
-        seed_keys(cfg.seeds, 1)
-    )
-    curve = []
-    for learn, chunks in ((False, cfg.pursuit_warmup_chunks), (True, cfg.pursuit_chunks)):
-        demo = reference.lead_pursuit if cfg.pursuit_demo == "lead" else None
-        chunk = pursuit.make_chunk(env, cfg.pursuit, cfg.chunk_steps, learn, demo)
-        fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)), donate_argnums=0)
-        for i in range(chunks):
-            t0 = time.perf_counter()
-            runner, m = fn(runner, hyper, env.params)
-            m = jax.device_get(m)
-            row = {
-                "stage": "pursuit", "chunk": i, "learn": learn,
-                "env_steps": int(runner.env_steps[0]),
-                "success": float(_rate(m, "successes")), "crash": float(_rate(m, "crashes")),
-                "reward": float(jnp.mean(m["reward"])), "seconds": time.perf_counter() - t0,
-            }  # fmt: skip
-            curve.append(row)
-            log(
-                f"[pursuit] {row['env_steps']:>8} steps/run success {row['success']:.2f} "
-                f"crash {row['crash']:.2f} reward {row['reward']:+.2f} ({row['seconds']:.1f}s)"
-            )
-    return runner.learner, curve
+def _chunk_row(m) -> dict:
+    """Host-side summary of one chunk's metrics (means over seeds; losses kept)."""
+    row = {"success": float(_rate(m, "successes")), "crash": float(_rate(m, "crashes"))}
+    for k, v in m.items():
+        if k not in ("episodes", "successes", "crashes"):
+            row[k] = float(jnp.mean(v))
+    return row
+
+
+# ---------------------------------------------------------------- stage 1: pursuit
+
+
+def init_pursuit(cfg: PipelineConfig):
+    """Stage-1 runners [S] (learner, envs, replay, key) of every seed."""
+    env = cfg.pursuit_env()
+    init = jax.vmap(lambda k: pursuit.init_runner(k, env, cfg.pursuit, env.params))
+    return jax.jit(init)(seed_keys(cfg.seeds, 1))
+
+
+def pursuit_chunk_fn(cfg: PipelineConfig, learn: bool):
+    """Jitted `fn(runner [S]) -> (runner, metrics)`: one stage-1 chunk of every seed (the
+    runner is donated). learn=False is the warm-up."""
+    env = cfg.pursuit_env()
+    hyper = cfg.pursuit_hyper.make().stack(cfg.seeds)
+    demo = reference.lead_pursuit if cfg.pursuit_demo == "lead" else None
+    chunk = pursuit.make_chunk(env, cfg.pursuit, cfg.chunk_steps, learn, demo)
+    fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)), donate_argnums=0)
+    return lambda runner: fn(runner, hyper, env.params)
+
+
+# ---------------------------------------------------------- stage 2: discriminator
 
 
 def train_discriminator(cfg: PipelineConfig, pursuit_actor_params):
     """Stage 2: rollouts of the frozen pursuit policy at every curriculum level, window
-    targets, then the n-head regression. Returns (disc params [S], held-out scores)."""
-    env = envs.make(cfg.train_scenario, evader=cfg.eval_evader)
+    targets, then the n-head regression. Returns (disc params [S], held-out data)."""
+    env = cfg.train_env()
     actor = cfg.pursuit.actor()
     dc = cfg.disc
     level_params = envs.stack_params([envs.curriculum_params(env.params, lv) for lv in cfg.levels])
@@ -128,14 +173,8 @@ def train_discriminator(cfg: PipelineConfig, pursuit_actor_params):
         g_rows = jnp.swapaxes(g_test, 1, 2).reshape(-1)
         return d_params, losses, test, g_rows
 
-    t0 = time.perf_counter()
     d_params, losses, test, g_rows = jax.jit(jax.vmap(one_seed))(
         seed_keys(cfg.seeds, 2), pursuit_actor_params
-    )
-    jax.block_until_ready(losses)
-    log(
-        f"[discriminator] fit loss {float(losses[:, :100].mean()):.4f} -> "
-        f"{float(losses[:, -100:].mean()):.4f} ({time.perf_counter() - t0:.1f}s)"
     )
     return d_params, {"losses": losses, "test": test, "g": g_rows}
 
@@ -145,92 +184,101 @@ def discriminator_scores(cfg: PipelineConfig, d_params, held_out, epsilon: float
     return jax.device_get(fn(d_params, held_out["test"], held_out["g"]))
 
 
-def train_recovery(cfg: PipelineConfig, pursuit_actor_params, d_params):
-    """Stage 3: the recovery policy over the curriculum levels. Returns (learner [S], curve)."""
-    env = envs.make(cfg.train_scenario, evader=cfg.eval_evader)
-    rc = cfg.recovery
-    hyper = ddpg.Hyper.make(**dict(cfg.recovery_hyper)).stack(cfg.seeds)
-    frozen = recovery.Frozen(pursuit_actor_params, d_params)
+# --------------------------------------------------------------- stage 3: recovery
+
+
+def recovery_replay_bytes(cfg: PipelineConfig) -> int:
+    """Bytes of the recovery replay buffers of all runs (DESIGN.md §3.5 estimate)."""
+    item = replay.item_bytes({"o": jnp.zeros(2 * cfg.train_env().observation_size + 6)})
+    return cfg.seeds * cfg.recovery.ddpg.buffer_capacity * item
+
+
+def init_recovery(cfg: PipelineConfig):
+    """Stage-3 runners [S] of every seed, their envs at the first curriculum level."""
+    env = cfg.train_env()
     first = envs.curriculum_params(env.params, cfg.levels[0])
-    need = (
-        cfg.seeds
-        * rc.ddpg.buffer_capacity
-        * replay.item_bytes({"o": jnp.zeros(2 * env.observation_size + 6)})
+    init = jax.vmap(lambda k: recovery.init_recovery(k, env, cfg.recovery, first))
+    return jax.jit(init)(seed_keys(cfg.seeds, 3))
+
+
+def recovery_chunk_fn(cfg: PipelineConfig, learn: bool):
+    """Jitted `fn(runner [S], frozen [S], level) -> (runner, metrics)`; the curriculum
+    level is a traced env param, so every level runs the same compiled chunk."""
+    env = cfg.train_env()
+    hyper = cfg.recovery_hyper.make().stack(cfg.seeds)
+    demo = reference.shield_policy(SHIELD_HORIZON) if cfg.recovery_demo == "shield" else None
+    chunk = recovery.make_recovery_chunk(
+        env, cfg.recovery, cfg.disc, cfg.pursuit, cfg.chunk_steps, learn, demo
     )
-    log(f"[recovery] replay {need / 2**30:.2f} GiB for {cfg.seeds} runs")
-    runner = jax.jit(jax.vmap(lambda k: recovery.init_recovery(k, env, rc, first)))(
-        seed_keys(cfg.seeds, 3)
+    fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, 0, None)), donate_argnums=0)
+    return lambda runner, frozen, level: fn(
+        runner, frozen, hyper, envs.curriculum_params(env.params, level)
     )
-    curve = []
-    plan = [(False, cfg.levels[0], cfg.recovery_warmup_chunks)] + [
+
+
+def recovery_plan(cfg: PipelineConfig) -> list[tuple[bool, int, int]]:
+    """(learn, level, chunks) blocks of stage 3: the warm-up, then each level."""
+    return [(False, cfg.levels[0], cfg.recovery_warmup_chunks)] + [
         (True, lv, cfg.recovery_chunks_per_level) for lv in cfg.levels
     ]
-    fns = {}
-    for learn, level, chunks in plan:
-        if learn not in fns:
-            chunk = recovery.make_recovery_chunk(
-                env, rc, cfg.disc, cfg.pursuit, cfg.chunk_steps, learn
-            )
-            fns[learn] = jax.jit(jax.vmap(chunk, in_axes=(0, 0, 0, None)), donate_argnums=0)
-        params = envs.curriculum_params(env.params, level)
-        for i in range(chunks):
-            t0 = time.perf_counter()
-            runner, m = fns[learn](runner, frozen, hyper, params)
-            m = jax.device_get(m)
-            row = {
-                "stage": "recovery", "level": level, "chunk": i, "learn": learn,
-                "env_steps": int(runner.env_steps[0]),
-                "success": float(_rate(m, "successes")), "crash": float(_rate(m, "crashes")),
-                "switch": float(jnp.mean(m["switch_fraction"])),
-                "danger": float(jnp.mean(m["danger"])), "seconds": time.perf_counter() - t0,
-            }  # fmt: skip
-            curve.append(row)
-            log(
-                f"[recovery L{level}] {row['env_steps']:>8} steps/run success "
-                f"{row['success']:.2f} crash {row['crash']:.2f} switch {row['switch']:.2f} "
-                f"danger-step {row['danger']:.3f} ({row['seconds']:.1f}s)"
-            )
-    return runner.learner, curve
+
+
+POLICIES = ("combined", "pursuit")
+
+
+def policy_fn(cfg: PipelineConfig, policy: str, params: dict, epsilon: float):
+    """`act(obs [E, OBS], g [E]) -> (action [E, 3], recovery acted [E])` of one seed's
+    params {pursuit, disc, recovery}: "pursuit" (pursuit_only) or "combined" (MSMAR)."""
+    p_actor, r_actor = cfg.pursuit.actor(), cfg.recovery.ddpg.actor()
+    if policy == "pursuit":
+        return lambda obs, g: (p_actor.apply(params["pursuit"], obs), jnp.zeros(obs.shape[0], bool))
+    frozen = recovery.Frozen(params["pursuit"], params["disc"])
+
+    def act(obs, g):
+        a_p, a_r, switch = recovery.combined_action(
+            p_actor, r_actor, cfg.disc, frozen, params["recovery"], obs, g, epsilon
+        )
+        return jnp.where(switch[:, None], a_r, a_p), switch
+
+    return act
+
+
+def evaluate_policy(
+    cfg: PipelineConfig, params: dict, policy: str, *, epsilon: float | None = None,
+    episodes: int | None = None, scenario: str | None = None, evader: str | None = None,
+    block: int = 0,
+) -> list[dict]:  # fmt: skip
+    """Per-seed aggregates of `policy` over `episodes` held-out episodes (key block 0 is
+    the test stream, shared by every method). `params` has a leading seed axis."""
+    if policy not in POLICIES:
+        raise ValueError(f"policy={policy!r} must be one of {', '.join(POLICIES)}")
+    env = cfg.eval_env(scenario, evader)
+    keys = evaluate.eval_keys(episodes or cfg.eval_episodes, block)
+    eps = cfg.epsilon if epsilon is None else epsilon
+    max_steps = int(env.params.max_steps)
+
+    def one(p):
+        return evaluate.run_episodes(env, env.params, policy_fn(cfg, policy, p, eps), keys,
+                                     max_steps)  # fmt: skip
+
+    result = jax.device_get(jax.jit(jax.vmap(one))(params))
+    dt = float(env.params.dt)
+    seeds = jax.tree.leaves(params)[0].shape[0]
+    return [evaluate.seed_aggregates(e, dt) for e in _per_seed(result, seeds)]
 
 
 def evaluate_methods(
     cfg: PipelineConfig,
-    pursuit_actor_params,
-    d_params,
-    rec_actor_params,
-    epsilon: float,
+    params: dict,
+    epsilon: float | None = None,
     scenario: str | None = None,
     evader: str | None = None,
     block: int = 0,
 ):
     """Per-seed aggregates of pursuit_only and msmar on the same held-out keys."""
-    env = envs.make(scenario or cfg.eval_scenario, evader=evader or cfg.eval_evader)
-    p_actor, r_actor = cfg.pursuit.actor(), cfg.recovery.ddpg.actor()
-    keys = evaluate.eval_keys(cfg.eval_episodes, block)  # block 0: the held-out test keys
-    max_steps = int(env.params.max_steps)
-
-    def pursuit_only(p_params):
-        def act(obs, g):
-            return p_actor.apply(p_params, obs), jnp.zeros(obs.shape[0], bool)
-
-        return evaluate.run_episodes(env, env.params, act, keys, max_steps)
-
-    def msmar(p_params, dp, rp):
-        def act(obs, g):
-            a_p, a_r, switch = recovery.combined_action(
-                p_actor, r_actor, cfg.disc, recovery.Frozen(p_params, dp), rp, obs, g, epsilon
-            )
-            return jnp.where(switch[:, None], a_r, a_p), switch
-
-        return evaluate.run_episodes(env, env.params, act, keys, max_steps)
-
-    dt = float(env.params.dt)
-    po = jax.device_get(jax.jit(jax.vmap(pursuit_only))(pursuit_actor_params))
-    ms = jax.device_get(jax.jit(jax.vmap(msmar))(pursuit_actor_params, d_params, rec_actor_params))
-    return (
-        [evaluate.seed_aggregates(e, dt) for e in _per_seed(po, cfg.seeds)],
-        [evaluate.seed_aggregates(e, dt) for e in _per_seed(ms, cfg.seeds)],
-    )
+    kw = {"epsilon": epsilon, "scenario": scenario, "evader": evader, "block": block}
+    return (evaluate_policy(cfg, params, "pursuit", **kw),
+            evaluate_policy(cfg, params, "combined", **kw))  # fmt: skip
 
 
 def _per_seed(tree, seeds: int) -> list:
@@ -241,20 +289,11 @@ def _per_seed(tree, seeds: int) -> list:
 def evaluate_pursuit(cfg: PipelineConfig, pursuit_actor_params, evader: str):
     """Stage-1 policy in `pursuit` (no obstacles) against `evader`, per seed, and the
     scripted lead-pursuit reference on the same held-out keys."""
-    env = envs.make("pursuit", evader=evader)
-    actor = cfg.pursuit.actor()
+    learned = evaluate_policy(cfg, {"pursuit": pursuit_actor_params}, "pursuit",
+                              scenario="pursuit", evader=evader, block=1)  # fmt: skip
+    env = cfg.eval_env("pursuit", evader)
     keys = evaluate.eval_keys(cfg.eval_episodes, block=1)
     max_steps = int(env.params.max_steps)
-
-    def one(p_params):
-        def act(obs, g):
-            return actor.apply(p_params, obs), jnp.zeros(obs.shape[0], bool)
-
-        return evaluate.run_episodes(env, env.params, act, keys, max_steps)
-
-    eps = jax.device_get(jax.jit(jax.vmap(one))(pursuit_actor_params))
-    dt = float(env.params.dt)
-    learned = [evaluate.seed_aggregates(e, dt) for e in _per_seed(eps, cfg.seeds)]
     ref = reference.rollout(env.config, env.params, reference.lead_pursuit, keys, max_steps)
     return learned, {
         "success_rate": float(jnp.mean(ref.success)),

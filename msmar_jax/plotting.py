@@ -94,6 +94,19 @@ class ObstacleSet:
         ):
             object.__setattr__(self, name, a)
 
+    @classmethod
+    def from_env(cls, obstacles) -> ObstacleSet:
+        """From an env's `Obstacles` pytree of one state (host or device arrays)."""
+        o = obstacles
+        return cls(
+            kind=np.asarray(o.kind),
+            centre=np.stack([np.asarray(o.cx), np.asarray(o.cy), np.asarray(o.cz)], axis=-1),
+            radius=np.asarray(o.radius),
+            top=np.asarray(o.top),
+            velocity=np.stack([np.asarray(o.vx), np.asarray(o.vy)], axis=-1),
+            active=np.asarray(o.active),
+        )
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class EpisodeTrace:

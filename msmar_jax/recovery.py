@@ -17,7 +17,7 @@ from brax.envs.base import State as EnvState
 from flax import struct
 
 import envs
-from msmar_jax import ddpg, discriminator, replay
+from msmar_jax import checks, ddpg, discriminator, replay
 from msmar_jax.pursuit import env_reset, env_step, episode_metrics, summarise, update_many
 
 COSTS = ("g", "g_clamped")
@@ -32,8 +32,8 @@ class RecoveryConfig:
     crash_penalty: float = -20.0
 
     def __post_init__(self):
-        if self.cost not in COSTS:
-            raise ValueError(f"recovery.cost={self.cost!r} must be one of {COSTS}")
+        checks.one_of(self, "cost", COSTS)
+        checks.in_range(self, "crash_penalty", -1e6, 0.0)
 
 
 @struct.dataclass
@@ -88,10 +88,13 @@ def init_recovery(
 
 def make_recovery_chunk(
     env: envs.PursuitEnv, cfg: RecoveryConfig, disc_cfg, pursuit_cfg: ddpg.DDPGConfig,
-    steps: int, learn: bool,
+    steps: int, learn: bool, demo_policy=None,
 ):  # fmt: skip
-    """chunk(runner, frozen, hyper, env_params) -> (runner, metrics). With learn=False the
-    recovery actions are uniform random and nothing is updated (warm-up)."""
+    """chunk(runner, frozen, hyper, env_params) -> (runner, metrics). With learn=False
+    nothing is updated (warm-up) and the recovery actions are uniform random, or
+    `demo_policy(env_config, env_params, game_state) -> action [3]` (e.g. the look-ahead
+    shield of envs.reference) with the exploration noise, filling the replay with
+    demonstrations of escapes."""
     pursuit_actor, rec_actor = pursuit_cfg.actor(), cfg.ddpg.actor()
     n = cfg.ddpg.envs_per_seed
 
@@ -103,6 +106,10 @@ def make_recovery_chunk(
             hyper.epsilon,
         )  # fmt: skip
         if learn:
+            a_r = ddpg.explore(k_act, a_r, hyper.noise_std)
+        elif demo_policy is not None:
+            gs = runner.env_state.pipeline_state
+            a_r = jax.vmap(lambda s: demo_policy(env.config, params, s))(gs)
             a_r = ddpg.explore(k_act, a_r, hyper.noise_std)
         else:
             a_r = jax.random.uniform(k_act, (n, 3), minval=-1.0, maxval=1.0)

@@ -1,16 +1,18 @@
-"""Saving a trained run and loading it back as a policy (DESIGN.md §4 Python API).
+"""Run directories: atomic result files, the resolved config, the final params, and
+loading a run back as a policy (DESIGN.md §4 Python API).
 
-A run directory holds `config.json` (the resolved PipelineConfig and epsilon) and an
-orbax checkpoint `params/` with the pursuit actor, discriminator and recovery actor
-params of every seed (leading seed axis). `load_policy` restores against an abstract
-target built from the config (`jax.eval_shape` of the initialisers), so a checkpoint
-that does not match the config is an error naming the directory.
+A run directory holds `config.toml` (the resolved `PipelineConfig`), an orbax checkpoint
+`params/` with the pursuit actor, discriminator and recovery actor params of every seed
+(leading seed axis), `checkpoints/` (the trainer's), `metrics.jsonl`, `metrics.csv`,
+`tb/` and `evaluation.json`. `load_run` restores `params/` against an abstract target
+built from the config (`jax.eval_shape` of the initialisers), so a checkpoint that does
+not match the config is an error naming the directory.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
+import math
 import os
 import pathlib
 import tempfile
@@ -20,31 +22,69 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 import envs
-from msmar_jax import ddpg, discriminator, pipeline, recovery
+from msmar_jax import config, ddpg, discriminator, pipeline, recovery
+
+CONFIG_FILE = "config.toml"
+PARAMS_DIR = "params"
 
 
-def config_to_dict(cfg: pipeline.PipelineConfig) -> dict:
-    return dataclasses.asdict(cfg)
+def write_text_atomic(path, text: str) -> None:
+    """Temporary file in the same folder, then rename: readers never see half a file."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
 
 
-def config_from_dict(d: dict) -> pipeline.PipelineConfig:
-    """Rebuild the nested frozen dataclasses from `config_to_dict` output."""
-
-    def tup(x):
-        return tuple(tup(v) for v in x) if isinstance(x, list) else x
-
-    d = {k: tup(v) for k, v in d.items()}
-    d["pursuit"] = ddpg.DDPGConfig(**{k: tup(v) for k, v in d["pursuit"].items()})
-    d["disc"] = discriminator.DiscriminatorConfig(**{k: tup(v) for k, v in d["disc"].items()})
-    rec = {k: tup(v) for k, v in d["recovery"].items()}
-    rec["ddpg"] = ddpg.DDPGConfig(**{k: tup(v) for k, v in rec["ddpg"].items()})
-    d["recovery"] = recovery.RecoveryConfig(**rec)
-    return pipeline.PipelineConfig(**d)
+def json_safe(obj):
+    """Non-finite floats as None (strict JSON has no NaN or inf)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
-def _abstract_params(cfg: pipeline.PipelineConfig):
+def write_json_atomic(path, obj) -> None:
+    write_text_atomic(path, json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
+
+
+def save_config(run_dir, cfg: pipeline.PipelineConfig) -> None:
+    write_text_atomic(pathlib.Path(run_dir) / CONFIG_FILE, config.dumps(cfg))
+
+
+def save_params(run_dir, params: dict) -> None:
+    """params {pursuit, disc, recovery} [S, ...] as the orbax checkpoint `params/`."""
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save(pathlib.Path(run_dir).resolve() / PARAMS_DIR, params, force=True)
+
+
+def save_run(run_dir, cfg: pipeline.PipelineConfig, params: dict) -> None:
+    """config.toml (atomically) and the params checkpoint."""
+    pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
+    save_config(run_dir, cfg)
+    save_params(run_dir, params)
+
+
+def load_config(run_dir) -> pipeline.PipelineConfig:
+    path = pathlib.Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise ValueError(f"{path}: not found ({run_dir} is not a run directory)")
+    return config.load(path)
+
+
+def abstract_params(cfg: pipeline.PipelineConfig):
     """Shapes of {pursuit, disc, recovery} params with a leading seed axis."""
-    obs_size = envs.make(cfg.train_scenario).observation_size
+    obs_size = cfg.train_env().observation_size
 
     def init(key):
         k1, k2, k3 = jax.random.split(key, 3)
@@ -58,37 +98,20 @@ def _abstract_params(cfg: pipeline.PipelineConfig):
     return jax.eval_shape(jax.vmap(init), keys)
 
 
-def save_run(run_dir, cfg: pipeline.PipelineConfig, epsilon: float, params: dict) -> None:
-    """Write config.json (atomically) and the params checkpoint."""
-    run_dir = pathlib.Path(run_dir).resolve()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    blob = json.dumps({"pipeline": config_to_dict(cfg), "epsilon": epsilon}, indent=2)
-    fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=".config.json.")
-    with os.fdopen(fd, "w") as f:
-        f.write(blob)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, run_dir / "config.json")
-    with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(run_dir / "params", params, force=True)
-
-
 def load_run(run_dir):
-    """(PipelineConfig, epsilon, params) of a saved run; ValueError naming the file."""
+    """(PipelineConfig, params) of a finished run; ValueError naming the file."""
     run_dir = pathlib.Path(run_dir).resolve()
-    path = run_dir / "config.json"
-    try:
-        meta = json.loads(path.read_text())
-        cfg = config_from_dict(meta["pipeline"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: not a readable run config ({exc})") from exc
-    target = _abstract_params(cfg)
+    cfg = load_config(run_dir)
+    path = run_dir / PARAMS_DIR
+    if not path.exists():
+        raise ValueError(f"{path}: not found (has the run finished? `msmar train --resume`)")
     try:
         with ocp.StandardCheckpointer() as ckpt:
-            params = ckpt.restore(run_dir / "params", target)
+            params = ckpt.restore(path, abstract_params(cfg))
     except Exception as exc:  # orbax raises many types for damaged or mismatched files
-        raise ValueError(f"{run_dir / 'params'}: checkpoint does not match the config "
+        raise ValueError(f"{path}: checkpoint does not match {run_dir / CONFIG_FILE} "
                          f"or is damaged ({type(exc).__name__})") from exc  # fmt: skip
-    return cfg, float(meta["epsilon"]), params
+    return cfg, params
 
 
 def load_policy(run_dir, seed: int = 0, policy: str = "combined"):
@@ -96,12 +119,14 @@ def load_policy(run_dir, seed: int = 0, policy: str = "combined"):
     "combined" (MSMAR: the recovery policy acts when the switch fires) or "pursuit".
     `obs` is the flat observation of an env with the run's max_obstacles; the switch uses
     g recomputed from the observation's ego altitude and nearest obstacle distance."""
-    cfg, epsilon, params = load_run(run_dir)
+    if policy not in pipeline.POLICIES:
+        raise ValueError(f"policy={policy!r} must be one of {', '.join(pipeline.POLICIES)}")
+    cfg, params = load_run(run_dir)
     if not 0 <= seed < cfg.seeds:
         raise ValueError(f"seed={seed} must be in [0, {cfg.seeds - 1}] for {run_dir}")
     one = jax.tree.map(lambda a: a[seed], params)
     p_actor, r_actor = cfg.pursuit.actor(), cfg.recovery.ddpg.actor()
-    env = envs.make(cfg.train_scenario)
+    env = cfg.train_env()
 
     def g_from_obs(obs):
         ego, obstacles, mask = envs.split_observation(obs, env.config.max_obstacles)
@@ -116,10 +141,9 @@ def load_policy(run_dir, seed: int = 0, policy: str = "combined"):
             return a_p
         frozen = recovery.Frozen(one["pursuit"], one["disc"])
         _, a_r, switch = recovery.combined_action(
-            p_actor, r_actor, cfg.disc, frozen, one["recovery"], obs, g_from_obs(obs), epsilon
-        )
+            p_actor, r_actor, cfg.disc, frozen, one["recovery"], obs, g_from_obs(obs),
+            cfg.epsilon,
+        )  # fmt: skip
         return jnp.where(switch[..., None], a_r, a_p)
 
-    if policy not in ("combined", "pursuit"):
-        raise ValueError(f"policy={policy!r} must be 'combined' or 'pursuit'")
     return act

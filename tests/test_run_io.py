@@ -1,7 +1,5 @@
 """Saving a run and loading it back as a policy: round trip and damaged files."""
 
-import json
-
 import jax
 import numpy as np
 import pytest
@@ -12,6 +10,7 @@ from msmar_jax import ddpg, discriminator, pipeline, run_io
 
 CFG = pipeline.PipelineConfig(
     seeds=2,
+    recovery_hyper=ddpg.HyperConfig(gamma=0.95, epsilon=0.1),
     pursuit=ddpg.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), max_obstacles=0),
     disc=discriminator.DiscriminatorConfig(hidden=(8,), n_heads=3),
 )
@@ -31,14 +30,14 @@ def _params(key):
 def saved(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("run")
     params = jax.vmap(_params)(jax.random.split(jax.random.PRNGKey(0), CFG.seeds))
-    run_io.save_run(run_dir, CFG, 0.1, params)
+    run_io.save_run(run_dir, CFG, params)
     return run_dir, params
 
 
 def test_round_trip_restores_config_and_params(saved):
     run_dir, params = saved
-    cfg, eps, restored = run_io.load_run(run_dir)
-    assert cfg == CFG and eps == pytest.approx(0.1)
+    cfg, restored = run_io.load_run(run_dir)
+    assert cfg == CFG and cfg.epsilon == pytest.approx(0.1)
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(restored), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -59,18 +58,18 @@ def test_damaged_config_names_the_file(saved, tmp_path):
     run_dir, _ = saved
     bad = tmp_path / "bad"
     bad.mkdir()
-    (bad / "config.json").write_text("{not json")
-    with pytest.raises(ValueError, match="config.json"):
+    (bad / "config.toml").write_text("seeds = [")
+    with pytest.raises(ValueError, match="config.toml"):
         run_io.load_run(bad)
 
 
 def test_mismatched_checkpoint_names_the_params(saved, tmp_path):
     run_dir, _ = saved
-    meta = json.loads((run_dir / "config.json").read_text())
-    meta["pipeline"]["disc"]["n_heads"] = 7  # params on disk have 3 heads
     other = tmp_path / "other"
     other.mkdir()
-    (other / "config.json").write_text(json.dumps(meta))
+    text = (run_dir / "config.toml").read_text()
+    assert "n_heads = 3" in text
+    (other / "config.toml").write_text(text.replace("n_heads = 3", "n_heads = 7"))
     (other / "params").symlink_to(run_dir / "params")
     with pytest.raises(ValueError, match="params"):
         run_io.load_run(other)

@@ -1,0 +1,213 @@
+"""Typed TOML configs (DESIGN.md §4): a file's tables map onto the frozen dataclasses of
+`pipeline.PipelineConfig` (nested dataclasses are nested tables), a `[profiles.NAME]`
+table holds overrides merged over the file's values, and `--set a.b=c` overrides any key
+last. Unknown keys are errors with a did-you-mean; values are type-checked here and
+range-checked by the dataclasses' `__post_init__`. Every error is a `ConfigError`: one
+line naming the file (or `--set`), the dotted key and what is allowed.
+
+TOML has no null: a field that may be None (an optional encoder) is written "none".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import pathlib
+import tomllib
+import types
+import typing
+
+import tomli_w
+
+from msmar_jax.pipeline import PipelineConfig
+
+PROFILES_KEY = "profiles"
+NONE = "none"
+
+
+class ConfigError(ValueError):
+    """A bad config file, profile, key or value (the CLI exits 2 with this message)."""
+
+
+def _suggest(word: str, allowed) -> str:
+    close = difflib.get_close_matches(word, list(allowed), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def _is_dataclass_type(tp) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _coerce(tp, value, key: str, source: str, default=None):
+    """`value` (from TOML) as the field type `tp`, or ConfigError naming `key`; a nested
+    table starts from `default` (the parent's default instance of that field)."""
+
+    def bad(what: str):
+        return ConfigError(f"{source}: {key}={value!r} must be {what}")
+
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(tp)
+        if type(None) in options and (value is None or value == NONE):
+            return None
+        (inner,) = [t for t in options if t is not type(None)]
+        return _coerce(inner, value, key, source, default)
+    if origin is tuple:
+        item = typing.get_args(tp)[0]
+        if not isinstance(value, list | tuple):
+            raise bad(f"a list of {item.__name__}")
+        return tuple(_coerce(item, v, f"{key}[{i}]", source) for i, v in enumerate(value))
+    if _is_dataclass_type(tp):
+        if not isinstance(value, dict):
+            raise bad(f"a table [{key}]")
+        return from_dict(tp, value, source, prefix=f"{key}.", base=default)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad("an integer")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad("a number")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise bad("a string")
+        return value
+    raise TypeError(f"config field {key} has an unsupported type {tp!r}")
+
+
+def from_dict(cls, data: dict, source: str, prefix: str = "", base=None):
+    """An instance of the frozen dataclass `cls` from a TOML table; missing keys keep the
+    values of `base` (default: `cls()`), so a partial [pursuit] table changes only what it
+    names."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    for k in data:
+        if k not in names:
+            raise ConfigError(
+                f"{source}: unknown key {prefix + k!r}{_suggest(k, names)} "
+                f"(allowed in this table: {', '.join(names)})"
+            )
+    base = cls() if base is None else base
+    values = {
+        k: _coerce(hints[k], v, prefix + k, source, getattr(base, k)) for k, v in data.items()
+    }
+    try:
+        return dataclasses.replace(base, **values)
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"{source}: {prefix}{exc}") from None
+
+
+def to_dict(obj) -> dict:
+    """A dataclass as a TOML-ready table (tuples as lists, None as "none")."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            v = to_dict(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        elif v is None:
+            v = NONE
+        out[f.name] = v
+    return out
+
+
+def dumps(cfg: PipelineConfig) -> str:
+    """The resolved config as TOML (what a run directory's config.toml holds)."""
+    return tomli_w.dumps(to_dict(cfg))
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def parse_set(text: str) -> tuple[list[str], object]:
+    """`a.b=VALUE` -> (["a", "b"], value). VALUE is read as a TOML value (1e-3, true,
+    [1, 2], "text"); anything that is not one is taken as a bare string."""
+    key, sep, raw = text.partition("=")
+    parts = key.strip().split(".")
+    if not sep or not all(p.strip() and p.strip().replace("_", "").isalnum() for p in parts):
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE with KEY like recovery.cost")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return [p.strip() for p in parts], value
+
+
+def _apply_set(tree: dict, parts: list[str], value, text: str) -> dict:
+    tree = dict(tree)
+    node = tree
+    for p in parts[:-1]:
+        child = node.get(p, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"--set {text!r}: {p!r} is a value, not a table")
+        node[p] = dict(child)
+        node = node[p]
+    node[parts[-1]] = value
+    return tree
+
+
+def read_toml(path) -> dict:
+    path = pathlib.Path(path)
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def profiles(path) -> list[str]:
+    return sorted(read_toml(path).get(PROFILES_KEY, {}))
+
+
+def resolve(data: dict, source: str, profile: str | None = None, sets=()) -> PipelineConfig:
+    """PipelineConfig from a TOML table, a profile of it and --set overrides."""
+    data = dict(data)
+    table = data.pop(PROFILES_KEY, {})
+    if profile is not None:
+        if profile not in table:
+            names = sorted(table)
+            raise ConfigError(
+                f"{source}: no profile {profile!r}{_suggest(profile, names)} "
+                f"(profiles: {', '.join(names) or 'none'})"
+            )
+        data = _merge(data, table[profile])
+    for text in sets:
+        parts, value = parse_set(text)
+        data = _apply_set(data, parts, value, text)
+    where = source if not sets else f"{source} (with --set)"
+    return from_dict(PipelineConfig, data, where)
+
+
+def load(path, profile: str | None = None, sets=()) -> PipelineConfig:
+    """The config of a TOML file, one of its profiles, and --set overrides."""
+    return resolve(read_toml(path), str(path), profile, sets)
+
+
+def diff(a: PipelineConfig, b: PipelineConfig) -> list[str]:
+    """Dotted keys whose values differ between two configs."""
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}", v
+
+    fa, fb = dict(flat(to_dict(a))), dict(flat(to_dict(b)))
+    return [k for k in fa if fa[k] != fb.get(k)]

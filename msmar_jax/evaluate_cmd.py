@@ -1,0 +1,72 @@
+"""`msmar evaluate RUN_DIR [--episodes N] [--scenario S] [--evader E] [--policy P]
+[--json]`: a trained run's policy on held-out episodes (the test key stream shared by
+every method), every seed, as a table or as the DESIGN.md §4 JSON object."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+from envs.params import EVADERS, SCENARIOS
+from msmar_jax.cli import int_in
+
+BLOCKS = {"test": 0, "validation": 2}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run_dir", type=pathlib.Path, help="a run directory of msmar train")
+    parser.add_argument(
+        "--episodes",
+        type=int_in(1),
+        default=None,
+        help="episodes per seed (default the run's eval_episodes)",
+    )
+    parser.add_argument("--scenario", choices=SCENARIOS, default=None)
+    parser.add_argument("--evader", choices=EVADERS, default=None)
+    parser.add_argument(
+        "--policy",
+        choices=("combined", "pursuit"),
+        default="combined",
+        help="combined: MSMAR; pursuit: pursuit_only",
+    )
+    parser.add_argument(
+        "--epsilon", type=float, default=None, help="switch threshold (default the run's)"
+    )
+    parser.add_argument(
+        "--keys",
+        choices=sorted(BLOCKS),
+        default="test",
+        help="held-out key stream: test (default) or validation",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object (§4)")
+
+
+def run(args) -> int:
+    from msmar_jax import evaluate, pipeline, run_io
+
+    if args.epsilon is not None and not -1.0 <= args.epsilon <= 1.0:
+        raise ValueError(f"--epsilon={args.epsilon} must be in [-1, 1]")
+    cfg, params = run_io.load_run(args.run_dir)
+    episodes = args.episodes or cfg.eval_episodes
+    per_seed = pipeline.evaluate_policy(
+        cfg,
+        params,
+        args.policy,
+        epsilon=args.epsilon,
+        episodes=episodes,
+        scenario=args.scenario,
+        evader=args.evader,
+        block=BLOCKS[args.keys],
+    )
+    name = "msmar" if args.policy == "combined" else "pursuit_only"
+    record = evaluate.method_record(name, per_seed, episodes)
+    if args.json:
+        print(json.dumps(run_io.json_safe(evaluate.schema_record(record)), allow_nan=False))
+    else:
+        print(
+            f"{args.run_dir}: {args.policy} policy in {args.scenario or cfg.eval_scenario} "
+            f"against {args.evader or cfg.eval_evader}"
+        )
+        print(evaluate.format_table([record]))
+    return 0

@@ -1,0 +1,121 @@
+"""`msmar render RUN_DIR [--episode K] [--seed S] [--scenario S] [--evader E] [--out F]`:
+the 3D trajectory of one held-out evaluation episode of a trained run's combined (MSMAR)
+policy, orange where the recovery policy acted, with range, g and the discriminator's
+risk over time beneath it. Episode K is episode K of `msmar evaluate`'s test keys."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+from envs.params import EVADERS, SCENARIOS
+from msmar_jax.cli import int_in
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run_dir", type=pathlib.Path, help="a run directory of msmar train")
+    parser.add_argument(
+        "--episode",
+        type=int_in(0),
+        default=None,
+        help="evaluation episode (default: the first where the recovery "
+        "policy acted and the pursuer captured with no danger step)",
+    )
+    parser.add_argument("--seed", type=int_in(0), default=0, help="which trained seed")
+    parser.add_argument("--scenario", choices=SCENARIOS, default=None)
+    parser.add_argument("--evader", choices=EVADERS, default=None)
+    parser.add_argument(
+        "--out", type=pathlib.Path, default=None, help="PNG path (default RUN_DIR/render.png)"
+    )
+
+
+def pick_episode(ep) -> int:
+    """The first episode where recovery acted and the capture had no danger step; else one
+    where recovery acted; else one that captured; else 0."""
+    import numpy as np
+
+    acted = np.asarray(ep.recovery_steps) > 0
+    clean = np.asarray(ep.success) & (np.asarray(ep.danger_steps) == 0)
+    for mask in (acted & clean, acted, np.asarray(ep.success)):
+        if mask.any():
+            return int(np.argmax(mask))
+    return 0
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from msmar_jax import discriminator, evaluate, pipeline, plotting, run_io
+
+    cfg, params = run_io.load_run(args.run_dir)
+    if args.seed >= cfg.seeds:
+        raise ValueError(f"--seed={args.seed} must be in [0, {cfg.seeds - 1}] for {args.run_dir}")
+    if args.episode is not None and args.episode >= cfg.eval_episodes:
+        raise ValueError(
+            f"--episode={args.episode} must be in [0, {cfg.eval_episodes - 1}] "
+            f"(the run's eval_episodes)"
+        )
+    one = jax.tree.map(lambda a: a[args.seed], params)
+    env = cfg.eval_env(args.scenario, args.evader)
+    keys = evaluate.eval_keys(cfg.eval_episodes, 0)
+    act = pipeline.policy_fn(cfg, "combined", one, cfg.epsilon)
+    episode = args.episode
+    if episode is None:
+        max_steps = int(env.params.max_steps)
+        run_all = jax.jit(lambda k: evaluate.run_episodes(env, env.params, act, k, max_steps))
+        episode = pick_episode(jax.device_get(run_all(keys)))
+
+    def act_risk(obs, g):
+        action, rec = act(obs, g)
+        return action, rec, discriminator.risk(cfg.disc, one["disc"], obs, g)
+
+    trace = evaluate.trace_episode(
+        env, env.params, act_risk, keys[episode], int(env.params.max_steps)
+    )
+    outcome = "captured" if trace["success"] else "crashed" if trace["crash"] else "no capture"
+    steps = len(trace["g"]) - 1
+    danger = int(jnp.sum(trace["g"][1:] > 0))
+    title = (
+        f"MSMAR (seed {args.seed}) vs {env.config.evader} evader in "
+        f"{env.config.scenario}, evaluation episode {episode}: {outcome} after {steps} "
+        f"steps, {danger} danger steps\norange: recovery policy acting; risk: "
+        f"max(g, max_k D_k), switch above epsilon {cfg.epsilon:g}"
+    )
+    picture = plotting.EpisodeTrace(
+        pursuer=trace["pursuer"],
+        evader=trace["evader"],
+        range_m=trace["range"],
+        g=trace["g"],
+        dt=float(env.params.dt),
+        obstacles=plotting.ObstacleSet.from_env(trace["obstacles"]),
+        recovery=trace["recovery"],
+        risk=trace["risk"],
+        epsilon=cfg.epsilon,
+        title=title,
+    )
+    out = args.out or args.run_dir / "render.png"
+    p = env.params
+    plotting.plot_episode(
+        picture,
+        out,
+        d_safe=float(p.d_safe),
+        z_floor=float(p.z_floor),
+        z_ceiling=float(p.z_ceiling),
+        h_alt=float(p.h_alt),
+    )
+    print(
+        json.dumps(
+            {
+                "file": str(out),
+                "seed": args.seed,
+                "episode": episode,
+                "outcome": outcome,
+                "steps": steps,
+                "danger_steps": danger,
+                "recovery_steps": int(trace["recovery"].sum()),
+            }
+        )
+    )
+    return 0

@@ -1,0 +1,109 @@
+"""`msmar train [CONFIG] [--profile P] [--method M] [--seeds N] [--set K=V ...] [--out DIR]
+[--resume]`: train every seed of a method, evaluate it, and write the run directory
+(config.toml, checkpoints/, metrics.jsonl/.csv, tb/, evaluation.json, params/)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+from msmar_jax.cli import int_in
+
+DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[1] / "experiments/configs/msmar.toml"
+MEMORY_FRACTION = 0.8  # refuse runs whose replay buffers alone exceed this share of RAM
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "config",
+        nargs="?",
+        type=pathlib.Path,
+        default=None,
+        help=f"TOML config (default {DEFAULT_CONFIG.name} of experiments/configs)",
+    )
+    parser.add_argument("--profile", default=None, help="a [profiles.NAME] table: quick, full")
+    parser.add_argument("--method", default=None, help="method (msmar)")
+    parser.add_argument("--seeds", type=int_in(1), default=None, help="number of seeds")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any config key, e.g. recovery.ddpg.batch_size=64",
+    )
+    parser.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=pathlib.Path("runs/train"),
+        help="run directory (default runs/train)",
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _config_given(args) -> bool:
+    return bool(args.config or args.profile or args.method or args.seeds or args.set)
+
+
+def resolve_config(args):
+    from msmar_jax import config
+
+    sets = list(args.set)
+    if args.method is not None:
+        sets.append(f"method={json.dumps(args.method)}")
+    if args.seeds is not None:
+        sets.append(f"seeds={args.seeds}")
+    path = args.config or DEFAULT_CONFIG
+    return config.load(path, args.profile, sets)
+
+
+def check_memory(cfg) -> None:
+    """Refuse a run whose replay buffers would not fit (DESIGN.md §6), saying how much."""
+    from msmar_jax import config, pipeline
+
+    need = pipeline.recovery_replay_bytes(cfg)
+    try:
+        have = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return
+    if need > MEMORY_FRACTION * have:
+        raise config.ConfigError(
+            f"the recovery replay of {cfg.seeds} seeds needs {need / 2**30:.1f} GiB, more "
+            f"than {MEMORY_FRACTION:.0%} of this machine's {have / 2**30:.1f} GiB; lower "
+            "seeds or recovery.ddpg.buffer_capacity"
+        )
+
+
+def run(args) -> int:
+    from msmar_jax import config, evaluate, pipeline, run_io, trainer
+
+    out = args.out
+    if args.resume:
+        cfg = run_io.load_config(out)
+        if _config_given(args):
+            asked = resolve_config(args)
+            if asked != cfg:
+                keys = ", ".join(config.diff(cfg, asked))
+                raise config.ConfigError(
+                    f"{out / run_io.CONFIG_FILE}: --resume with a different config "
+                    f"(differs in {keys}); resume without config options"
+                )
+    else:
+        cfg = resolve_config(args)
+    check_memory(cfg)
+    n_tasks = len(trainer.plan(cfg))
+    print(
+        f"msmar train: {cfg.method}, {cfg.seeds} seeds, {n_tasks} tasks, recovery replay "
+        f"{pipeline.recovery_replay_bytes(cfg) / 2**30:.2f} GiB -> {out}",
+        file=sys.stderr,
+        flush=True,
+    )
+    result = trainer.Trainer(cfg, out, progress=not args.quiet).run(resume=args.resume)
+    print(evaluate.format_table(result["methods"], result.get("msmar_minus_pursuit_only")))
+    print(f"wrote {out / 'evaluation.json'}")
+    return 0

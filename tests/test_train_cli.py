@@ -1,0 +1,335 @@
+"""`msmar train / evaluate / render` end to end on a tiny run: exact resume after SIGKILL,
+the NaN stop, damaged and mismatched checkpoints, the §4 JSON schema, config errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+
+import jax
+import jsonschema
+import numpy as np
+import pytest
+
+from msmar_jax import cli, config, pipeline, run_io, trainer
+
+TINY = """
+seeds = 2
+chunk_steps = 8
+checkpoint_every = 1
+pursuit_warmup_chunks = 1
+pursuit_chunks = 2
+levels = [0, 1]
+recovery_warmup_chunks = 1
+recovery_chunks_per_level = 2
+eval_episodes = 4
+eval_pursuit_evaders = ["straight"]
+
+[pursuit]
+actor_hidden = [16]
+critic_hidden = [16]
+batch_size = 16
+buffer_capacity = 512
+envs_per_seed = 4
+updates_per_step = 1
+
+[disc]
+n_heads = 3
+hidden = [16]
+rollout_envs = 4
+rollout_steps = 40
+batch_size = 32
+fit_steps = 20
+
+[recovery.ddpg]
+actor_hidden = [16]
+critic_hidden = [16]
+batch_size = 16
+buffer_capacity = 512
+envs_per_seed = 4
+
+[profiles.nan]
+pursuit_hyper = { actor_lr = 1e30, critic_lr = 1e30 }
+"""
+TIMING = set(trainer.TIMING_KEYS)
+SCHEMA = {
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["method", "seeds", "episodes", "metrics"],
+    "properties": {
+        "method": {"type": "string"},
+        "seeds": {"type": "integer", "minimum": 1},
+        "episodes": {"type": "integer", "minimum": 1},
+        "metrics": {
+            "type": "object",
+            "additionalProperties": False,
+            "required": list(pipeline.evaluate.METRICS),
+            "patternProperties": {
+                ".*": {
+                    "type": "object",
+                    "additionalProperties": False,
+                    "required": ["mean", "ci95"],
+                    "properties": {
+                        "mean": {"type": ["number", "null"]},
+                        "ci95": {
+                            "type": "array",
+                            "items": {"type": ["number", "null"]},
+                            "minItems": 2,
+                            "maxItems": 2,
+                        },
+                    },
+                }
+            },
+        },
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """A folder with tiny.toml and a shared XLA compilation cache for the subprocesses."""
+    root = tmp_path_factory.mktemp("train_cli")
+    (root / "tiny.toml").write_text(TINY)
+    env = dict(os.environ)
+    env.update(
+        JAX_COMPILATION_CACHE_DIR=str(root / "xla_cache"),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+    )
+    return root, env
+
+
+def _train(work, out, *extra, config_file=True, **popen):
+    root, env = work
+    cmd = [sys.executable, "-m", "msmar_jax", "train", "--out", str(out)]
+    if config_file:
+        cmd.append(str(root / "tiny.toml"))
+    return subprocess.Popen(
+        [*cmd, *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        **popen,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def finished(work):
+    """An uninterrupted tiny run."""
+    out = work[0] / "uninterrupted"
+    proc = _train(work, out)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    return out
+
+
+def _rows(run_dir):
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def _finalised_steps(ckpt_dir: pathlib.Path) -> list[int]:
+    if not ckpt_dir.exists():
+        return []
+    return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit())
+
+
+def test_finished_run_has_every_file(finished):
+    for name in ("config.toml", "metrics.jsonl", "metrics.csv", "evaluation.json"):
+        assert (finished / name).is_file(), name
+    assert list((finished / "tb").glob("events.out.tfevents.*"))
+    rows = _rows(finished)
+    assert [r["stage"] for r in rows] == ["pursuit"] * 3 + ["disc"] + ["recovery"] * 5 + [
+        "evaluate"
+    ]
+    assert config.load(finished / "config.toml") == config.load(finished.parent / "tiny.toml")
+    header = (finished / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert {"task", "stage", "env_steps", "success"} <= set(header)
+
+
+def test_resume_after_sigkill_is_bitwise_equal(work, finished):
+    out = work[0] / "killed"
+    proc = _train(work, out)
+    deadline = time.time() + 600
+    while not [s for s in _finalised_steps(out / "checkpoints") if s >= 5]:  # in stage 3
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "evaluation.json").exists()
+    resumed = _train(work, out, "--resume")
+    _, stderr = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, stderr
+
+    assert _rows(out) == _rows(finished)
+    assert (out / "evaluation.json").read_text() == (finished / "evaluation.json").read_text()
+    _, a = run_io.load_run(finished)
+    _, b = run_io.load_run(out)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_checkpoint_round_trip_restores_everything(tmp_path):
+    cfg = config.resolve(tomllib.loads(TINY), "tiny")
+    t = trainer.Trainer(cfg, tmp_path, progress=False)
+    runner = pipeline.init_pursuit(cfg)
+    runner, _ = pipeline.pursuit_chunk_fn(cfg, learn=False)(runner)
+    runner, _ = pipeline.pursuit_chunk_fn(cfg, learn=True)(runner)
+    state = {"pursuit_runner": runner}
+    expected = jax.device_get(state)
+    mngr = t._manager()
+    t.save(mngr, 2, state, {"done": 2, "rows": [], "config": config.dumps(cfg)})
+    restored, meta = t.restore(mngr, 2)
+    assert meta["done"] == 2
+    flat_a = jax.tree_util.tree_flatten_with_path(expected)[0]
+    flat_b = jax.tree_util.tree_flatten_with_path(restored)[0]
+    assert [p for p, _ in flat_a] == [p for p, _ in flat_b]
+    for (path, x), (_, y) in zip(flat_a, flat_b, strict=True):
+        assert np.asarray(y).dtype == np.asarray(x).dtype, path
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=str(path))
+    # the optimiser state, the keys and the replay are among what came back
+    names = " ".join(jax.tree_util.keystr(p) for p, _ in flat_b)
+    for part in ("actor_opt_state", "critic_opt_state", ".key", "buffer"):
+        assert part in names
+
+
+def test_non_finite_loss_stops_with_exit_1_keeping_the_checkpoint(work):
+    out = work[0] / "nan"
+    proc = _train(work, out, "--profile", "nan")
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 1, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert "non-finite" in last and "stage pursuit" in last and "Traceback" not in stderr
+    steps = _finalised_steps(out / "checkpoints")
+    assert steps == [1]  # the warm-up's checkpoint, nothing after it
+    assert f"checkpoints/{steps[-1]}" in last
+    t = trainer.Trainer(config.load(out / "config.toml"), out, progress=False)
+    state, meta = t.restore(t._manager(), 1)
+    assert meta["done"] == 1
+    assert bool(trainer._all_finite(state["pursuit_runner"].learner.actor_params))
+
+
+def test_mismatched_and_damaged_checkpoints_name_the_file(work, finished, tmp_path):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(finished, run)
+    toml = (run / "config.toml").read_text().replace("eval_episodes = 4", "eval_episodes = 5")
+    (run / "config.toml").write_text(toml)
+    proc = _train(work, run, "--resume", config_file=False)
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 1, stderr
+    assert "another config" in stderr and str(run / "checkpoints") in stderr
+
+    run2 = tmp_path / "damaged"
+    shutil.copytree(finished, run2)
+    steps = _finalised_steps(run2 / "checkpoints")
+    for f in (run2 / "checkpoints" / str(steps[-1]) / "meta").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"\x00garbage")
+    proc = _train(work, run2, "--resume", config_file=False)
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 1, stderr
+    assert "damaged" in stderr and str(run2 / "checkpoints" / str(steps[-1])) in stderr
+    assert "Traceback" not in stderr
+
+
+def test_a_second_train_into_a_run_dir_refuses(work, finished):
+    code, err = _cli(["train", str(work[0] / "tiny.toml"), "--out", str(finished)])
+    assert code == 2 and "--resume" in err
+
+
+def _cli(argv, capsys=None):
+    import contextlib
+    import io
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = cli.main(argv)
+        except SystemExit as exc:  # argparse
+            code = exc.code
+    if capsys is not None:
+        return code, out.getvalue(), err.getvalue()
+    return code, err.getvalue()
+
+
+def test_evaluate_json_matches_the_schema(finished):
+    code, out, err = _cli(["evaluate", str(finished), "--json", "--episodes", "3"], capsys=True)
+    assert code == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 1
+    record = json.loads(lines[0])
+    jsonschema.validate(record, SCHEMA)
+    assert record["method"] == "msmar" and record["seeds"] == 2 and record["episodes"] == 3
+
+    code, out, _ = _cli(["evaluate", str(finished), "--json", "--policy", "pursuit"], True)
+    record = json.loads(out)
+    jsonschema.validate(record, SCHEMA)
+    assert record["method"] == "pursuit_only"
+    assert record["metrics"]["recovery_fraction"]["mean"] == 0.0
+    evaluation = json.loads((finished / "evaluation.json").read_text())
+    saved = {m["method"]: m for m in evaluation["methods"]}["pursuit_only"]
+    for name in ("success_rate", "crash_rate", "safe_rate"):  # same keys, same numbers
+        assert record["metrics"][name]["mean"] == pytest.approx(saved["metrics"][name]["mean"])
+
+
+def test_render_writes_a_png(finished, tmp_path):
+    out = tmp_path / "episode.png"
+    code, stdout, err = _cli(
+        ["render", str(finished), "--episode", "1", "--seed", "1", "--out", str(out)], True
+    )
+    assert code == 0, err
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    info = json.loads(stdout)
+    assert info["episode"] == 1 and info["seed"] == 1 and info["steps"] >= 1
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--set", "recovery.ddpg.bufer_capacity=9"], "did you mean 'buffer_capacity'"),
+        (["--set", "seeds=0"], "seeds=0 must be >= 1"),
+        (["--set", "recovery_hyper.gamma=1.5"], "gamma=1.5 must be in [0.0, 1.0)"),
+        (["--set", "disc.encoder=atention"], "disc.encoder='atention' must be one of"),
+        (["--set", "seeds"], "expected KEY=VALUE"),
+        (["--set", "seeds=two"], "seeds='two' must be an integer"),
+        (["--profile", "quik"], "did you mean 'quick'"),
+        (["--method", "primal_dual"], "method='primal_dual' must be one of 'msmar'"),
+        (["--seeds", "0"], "--seeds: 0 must be >= 1"),
+    ],
+)
+def test_config_errors_exit_2_with_one_line(argv, needle, tmp_path):
+    toml = tmp_path / "c.toml"
+    toml.write_text(TINY + "\n[profiles.quick]\nseeds = 1\n")
+    code, err = _cli(["train", str(toml), "--out", str(tmp_path / "run"), *argv])
+    assert code == 2
+    assert needle in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_missing_and_malformed_files_exit_2(tmp_path):
+    code, err = _cli(["train", str(tmp_path / "nope.toml")])
+    assert code == 2 and "nope.toml: config file not found" in err
+    bad = tmp_path / "bad.toml"
+    bad.write_text("seeds = [1,\n")
+    code, err = _cli(["train", str(bad)])
+    assert code == 2 and "bad.toml: not valid TOML" in err
+    code, err = _cli(["evaluate", str(tmp_path)])
+    assert code == 2 and "config.toml: not found" in err
+    code, err = _cli(["train", "--resume", "--out", str(tmp_path / "none")])
+    assert code == 2 and "config.toml: not found" in err
+
+
+def test_a_subprocess_usage_error_has_no_traceback(work):
+    root, env = work
+    proc = subprocess.run(
+        [sys.executable, "-m", "msmar_jax", "evaluate", str(root), "--policy", "shield"],
+        env=env, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and "invalid choice" in proc.stderr
