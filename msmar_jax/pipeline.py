@@ -42,12 +42,12 @@ class PipelineConfig:
     pursuit_chunks: int = 130
     train_scenario: str = "mixed"
     levels: tuple[int, ...] = (0, 1, 2, 3)
-    disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig()
+    disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=10)
     recovery: recovery.RecoveryConfig = recovery.RecoveryConfig()
     recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(gamma=0.95, epsilon=-0.1)
-    recovery_warmup_chunks: int = 1
-    recovery_demo: str = "random"  # warm-up recovery actions: "shield" + noise, or "random"
-    recovery_chunks_per_level: int = 12
+    recovery_warmup_chunks: int = 4
+    recovery_demo: str = "shield"  # warm-up recovery actions: "shield" + noise, or "random"
+    recovery_chunks_per_level: int = 20
     eval_scenario: str = "spheres_paper"
     eval_evader: str = "flee"
     eval_episodes: int = 512

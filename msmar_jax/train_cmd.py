@@ -43,6 +43,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from its last checkpoint"
     )
+    parser.add_argument(
+        "--from",
+        dest="from_run",
+        type=pathlib.Path,
+        default=None,
+        metavar="RUN_DIR",
+        help="reuse stages 1-2 (pursuit policy, "
+        "discriminator) of RUN_DIR, whose config must agree on them",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -103,7 +112,8 @@ def run(args) -> int:
         file=sys.stderr,
         flush=True,
     )
-    result = trainer.Trainer(cfg, out, progress=not args.quiet).run(resume=args.resume)
+    t = trainer.Trainer(cfg, out, progress=not args.quiet)
+    result = t.run(resume=args.resume, from_run=args.from_run)
     print(evaluate.format_table(result["methods"], result.get("msmar_minus_pursuit_only")))
     print(f"wrote {out / 'evaluation.json'}")
     return 0

@@ -31,6 +31,12 @@ import tqdm
 from msmar_jax import config, evaluate, pipeline, recovery, run_io
 
 CHECKPOINTS = "checkpoints"
+# PipelineConfig keys that decide stages 1 and 2 (the env of stage 2 included)
+SHARED_KEYS = (
+    "seeds", "chunk_steps", "pursuit_evader", "pursuit", "pursuit_hyper",
+    "pursuit_warmup_chunks", "pursuit_demo", "pursuit_chunks", "train_scenario", "levels",
+    "disc", "eval_evader",
+)  # fmt: skip
 TIMING_KEYS = ("wall_s", "env_steps_per_s")  # the only run-dependent fields of a row
 
 
@@ -223,14 +229,23 @@ class Trainer:
 
     # ---------------------------------------------------------------- checkpoints
 
-    def _manager(self) -> ocp.CheckpointManager:
+    def stage_ends(self) -> list[int]:
+        """Checkpoint steps (tasks done) at the end of each stage."""
+        return [i + 1 for i in range(len(self.tasks)) if self._stage_end(i)]
+
+    def _manager(self, directory=None) -> ocp.CheckpointManager:
+        """The newest two checkpoints, and every stage end (so later runs can start from
+        this run's stages 1 and 2: `msmar train --from`)."""
+        from orbax.checkpoint import checkpoint_managers as cm
+
+        keep = cm.AnyPreservationPolicy([cm.LatestN(2), cm.CustomSteps(steps=self.stage_ends())])
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=2,
             create=True,
             enable_async_checkpointing=False,
             cleanup_tmp_directories=True,
+            preservation_policy=keep,
         )
-        return ocp.CheckpointManager(self.ckpt_dir, options=options)
+        return ocp.CheckpointManager(directory or self.ckpt_dir, options=options)
 
     def save(self, mngr, done: int, state: dict, meta: dict) -> None:
         items = {"meta": ocp.args.JsonSave(meta)}
@@ -337,7 +352,11 @@ class Trainer:
             **{name: float(jnp.mean(v)) for name, v in scores.items()},
             "wall_s": round(time.perf_counter() - t0, 3),
         }
-        return state, row, {n: [float(x) for x in v] for n, v in scores.items()}
+        return (
+            state,
+            row,
+            {"epsilon": self.cfg.epsilon, **{n: [float(x) for x in v] for n, v in scores.items()}},
+        )
 
     def _evaluate(self, state: dict) -> dict:
         cfg = self.cfg
@@ -407,8 +426,40 @@ class Trainer:
             state[f"{stage}_actor"] = state.pop(f"{stage}_runner").learner.actor_params
         return state
 
-    def run(self, resume: bool = False) -> dict:
-        """Run every remaining task; returns the evaluation (also in evaluation.json)."""
+    def disc_step(self) -> int:
+        """Tasks done at the end of stage 2 (the discriminator)."""
+        return next(i + 1 for i, t in enumerate(self.tasks) if t.stage == "disc")
+
+    def from_run(self, source) -> tuple[dict, dict]:
+        """State and metrics rows after stage 2 of another run whose stages 1 and 2 have the
+        same config (DESIGN.md §3.5: stages 1 and 2 are shared by every method)."""
+        source = pathlib.Path(source).resolve()
+        other = run_io.load_config(source)
+        differ = [k for k in config.diff(other, self.cfg) if k.split(".")[0] in SHARED_KEYS]
+        if differ:
+            raise config.ConfigError(
+                f"{source / run_io.CONFIG_FILE}: its stages 1-2 differ from this config in "
+                f"{', '.join(differ)}; --from needs them equal"
+            )
+        donor = Trainer(other, source, progress=False)
+        step = donor.disc_step()
+        mngr = donor._manager()
+        if step not in mngr.all_steps():
+            raise TrainingFailure(
+                f"{donor.ckpt_dir / str(step)}: no checkpoint at the end "
+                "of stage 2 (has that run finished its discriminator?)"
+            )
+        state, meta = donor.restore(mngr, step)
+        meta = {
+            "done": step, "rows": meta["rows"], "config": config.dumps(self.cfg),
+            "discriminator": meta.get("discriminator"), "stages_1_2_from": str(source),
+        }  # fmt: skip
+        return state, meta
+
+    def run(self, resume: bool = False, from_run=None) -> dict:
+        """Run every remaining task; returns the evaluation (also in evaluation.json).
+        `from_run`: start after stage 2 with the pursuit policy and discriminator of that
+        run directory."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         mngr = self._manager()
         latest = mngr.latest_step()
@@ -419,6 +470,10 @@ class Trainer:
             )
         if latest is not None:
             state, meta = self.restore(mngr, latest)
+        elif from_run is not None:
+            run_io.save_config(self.run_dir, self.cfg)
+            state, meta = self.from_run(from_run)
+            self.save(mngr, meta["done"], state, meta)
         else:
             run_io.save_config(self.run_dir, self.cfg)
             state, meta = {}, {"done": 0, "rows": [], "config": config.dumps(self.cfg)}

@@ -333,3 +333,25 @@ def test_a_subprocess_usage_error_has_no_traceback(work):
     )  # fmt: skip
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1 and "invalid choice" in proc.stderr
+
+
+def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
+    out = tmp_path / "eps"
+    proc = _train(work, out, "--from", str(finished), "--set", "recovery_hyper.epsilon=0.05")
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    mine, theirs = _rows(out), _rows(finished)
+    n = next(i for i, r in enumerate(theirs) if r["stage"] == "disc") + 1
+    assert mine[:n] == theirs[:n]  # stages 1-2 copied, not retrained
+    assert len(mine) == len(theirs)
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["epsilon"] == 0.05
+    _, a = run_io.load_run(finished)
+    _, b = run_io.load_run(out)
+    np.testing.assert_array_equal(
+        np.asarray(jax.tree.leaves(a["disc"])[0]), np.asarray(jax.tree.leaves(b["disc"])[0])
+    )
+
+    code, err = _cli(["train", str(work[0] / "tiny.toml"), "--from", str(finished),
+                      "--set", "disc.n_heads=2", "--out", str(tmp_path / "x")])  # fmt: skip
+    assert code == 2 and "disc.n_heads" in err and "--from needs them equal" in err
