@@ -167,7 +167,7 @@ def _draw_trace(row: Row, result, index: int, title: str, path: pathlib.Path) ->
     import jax
 
     from envs import reference
-    from msmar_jax.plotting import EpisodeTrace, ObstacleSet, plot_episode
+    from msmar_jax.plotting import EpisodeTrace, ObstacleSet, env_limits, plot_episode
 
     cfg, params = _env(row)
     trace = result.trace
@@ -189,14 +189,7 @@ def _draw_trace(row: Row, result, index: int, title: str, path: pathlib.Path) ->
         epsilon=0.0,
         title=title,
     )
-    plot_episode(
-        episode,
-        path,
-        d_safe=float(params.d_safe),
-        z_floor=float(params.z_floor),
-        z_ceiling=float(params.z_ceiling),
-        h_alt=float(params.h_alt),
-    )
+    plot_episode(episode, path, **env_limits(params))
     return {"steps": n - 1, "override_steps": int(overridden.sum())}
 
 

@@ -18,7 +18,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
-__all__ = ["EpisodeTrace", "ObstacleSet", "plot_episode"]
+__all__ = ["EpisodeTrace", "ObstacleSet", "env_limits", "plot_episode"]
 
 SPHERE, CYLINDER = 0, 1
 D_CAPTURE = 300.0  # capture radius [m] (DESIGN §2.4, d_success)
@@ -394,6 +394,12 @@ def _draw_3d(
     ax.set_zlabel("z up [km]", labelpad=4)
     ax.tick_params(labelsize=8, pad=1)
     return handles
+
+
+def env_limits(params) -> dict[str, float]:
+    """The keyword limits of :func:`plot_episode` from an env's parameters."""
+    names = ("d_safe", "z_floor", "z_ceiling", "h_alt")
+    return {k: float(getattr(params, k)) for k in names}
 
 
 def plot_episode(

@@ -96,15 +96,7 @@ def run(args) -> int:
         title=title,
     )
     out = args.out or args.run_dir / "render.png"
-    p = env.params
-    plotting.plot_episode(
-        picture,
-        out,
-        d_safe=float(p.d_safe),
-        z_floor=float(p.z_floor),
-        z_ceiling=float(p.z_ceiling),
-        h_alt=float(p.h_alt),
-    )
+    plotting.plot_episode(picture, out, **plotting.env_limits(env.params))
     print(
         json.dumps(
             {
