@@ -23,6 +23,7 @@ from msmar_jax.encoders import ENCODER_KINDS
 from msmar_jax.networks import MLP, ObsTorso
 
 LOSSES = ("mse", "bce")
+TARGETS = ("window", "td")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,10 @@ class DiscriminatorConfig:
     fit_steps: int = 4000
     lr: float = 1e-3
     max_obstacles: int = 16
+    target: str = "window"  # "window": n heads on window maxima; "td": one V by n-step TD
+    gamma_s: float = 0.9  # td: discount of the safety backup
+    td_tau: float = 0.5  # td: Polyak rate of the target network, once per refresh
+    td_refresh: int = 50  # td: SGD steps between recomputing targets with the target net
 
     def __post_init__(self):
         checks.at_least(self, 1, "n_heads", "hidden", "rollout_envs", "rollout_steps")
@@ -49,10 +54,18 @@ class DiscriminatorConfig:
         checks.in_range(self, "rollout_noise", 0.0, 10.0)
         checks.in_range(self, "lr", 0.0, float("inf"), lo_open=True)
         checks.one_of(self, "loss", LOSSES)
+        checks.one_of(self, "target", TARGETS)
+        checks.in_range(self, "gamma_s", 0.0, 1.0, hi_open=True)
+        checks.in_range(self, "td_tau", 0.0, 1.0, lo_open=True)
+        checks.at_least(self, 1, "td_refresh")
+        if self.target == "td" and self.loss != "mse":
+            raise ValueError("loss must be 'mse' with target='td' (a value regression)")
         checks.one_of(self, "encoder", (None, *ENCODER_KINDS))
 
     def model(self) -> Discriminator:
-        return Discriminator(self.hidden, self.n_heads, self.max_obstacles, self.encoder)
+        """n heads (window targets), or one safety value V with target "td"."""
+        heads = 1 if self.target == "td" else self.n_heads
+        return Discriminator(self.hidden, heads, self.max_obstacles, self.encoder)
 
 
 class Discriminator(nn.Module):
@@ -79,14 +92,15 @@ class Rollout:
     g_next: jax.Array
     terminated: jax.Array
     truncated: jax.Array
+    next_obs: jax.Array | None = None  # obs of s_{t+1} before auto-reset (td only)
 
 
 def rollout_policy(
     env: envs.PursuitEnv, params: envs.EnvParams, policy, key: jax.Array, n_envs: int,
-    steps: int, noise_std: float = 0.0,
+    steps: int, noise_std: float = 0.0, next_obs: bool = False,
 ) -> Rollout:  # fmt: skip
     """Roll `policy(obs [E, OBS]) -> actions [E, 3]` with Gaussian noise for `steps` steps
-    of `n_envs` auto-resetting envs."""
+    of `n_envs` auto-resetting envs (with `next_obs`, also keep s_{t+1}'s observation)."""
     k_reset, k_run = jax.random.split(key)
     state = jax.vmap(lambda k: env.reset(k, params))(jax.random.split(k_reset, n_envs))
 
@@ -96,6 +110,7 @@ def rollout_policy(
         row = Rollout(
             obs=state.obs, g=state.metrics["g"], g_next=stepped.metrics["g"],
             terminated=stepped.info["terminated"] > 0, truncated=stepped.info["truncated"] > 0,
+            next_obs=stepped.obs if next_obs else None,
         )  # fmt: skip
         return nxt, row
 
@@ -186,3 +201,57 @@ def switch_scores(cfg: DiscriminatorConfig, d_params, data: Dataset, g: jax.Arra
         "false_alarm": jnp.sum(safe & fired) / jnp.maximum(jnp.sum(safe), 1),
         "danger_rows": jnp.sum(danger),
     }
+
+
+def fit_td(key: jax.Array, cfg: DiscriminatorConfig, roll: Rollout, d_params):
+    """Option target = "td" (DESIGN.md §3.3): policy evaluation of the discounted safety
+    value V by the n-step backup of `targets.td_safety_target` (n = cfg.n_heads) along
+    the stored trajectories `roll` ([..., T, E] time-major, next_obs required). Every
+    `td_refresh` Adam steps the targets W_0 of all rows are recomputed with the target
+    network V', which then moves towards V by Polyak averaging (rate td_tau).
+    Returns (params, per-step losses [fit_steps // td_refresh * td_refresh])."""
+    opt, model = optax.adam(cfg.lr), cfg.model()
+
+    def seq(a, trailing: int = 0):  # [..., T, E, *trailing] -> env-major [M, T, *trailing]
+        lead = a.ndim - 2 - trailing
+        a = jnp.moveaxis(a, lead + 1, lead)
+        return a.reshape((-1, a.shape[lead + 1]) + a.shape[lead + 2 :])
+
+    g, g_next = seq(roll.g), seq(roll.g_next)  # [M, T]
+    term, trunc = seq(roll.terminated), seq(roll.truncated)
+    obs = seq(roll.obs, 1).reshape(-1, roll.obs.shape[-1])  # [M*T, OBS]
+    next_obs = seq(roll.next_obs, 1).reshape(-1, roll.obs.shape[-1])
+    rows = obs.shape[0]
+
+    def refresh(carry, k):
+        params, target, opt_state = carry
+        v_next = model.apply(target, next_obs)[:, 0].reshape(g.shape)
+        w0, valid = targets.td_safety_target(
+            g, g_next, v_next, term, trunc, gamma_s=cfg.gamma_s, n=cfg.n_heads
+        )
+        w0, valid = w0.reshape(-1), valid.reshape(-1).astype(jnp.float32)
+
+        def sgd(carry, k):
+            params, opt_state = carry
+            idx = jax.random.randint(k, (cfg.batch_size,), 0, rows)
+
+            def loss_fn(p):
+                pred = model.apply(p, obs[idx])[:, 0]
+                w = valid[idx]
+                return jnp.sum(w * (pred - w0[idx]) ** 2) / jnp.maximum(jnp.sum(w), 1.0)
+
+            value, grads = jax.value_and_grad(loss_fn)(params)
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), value
+
+        (params, opt_state), losses = jax.lax.scan(
+            sgd, (params, opt_state), jax.random.split(k, cfg.td_refresh)
+        )
+        target = optax.incremental_update(params, target, cfg.td_tau)
+        return (params, target, opt_state), losses
+
+    n_refresh = max(1, cfg.fit_steps // cfg.td_refresh)
+    (d_params, _, _), losses = jax.lax.scan(
+        refresh, (d_params, d_params, opt.init(d_params)), jax.random.split(key, n_refresh)
+    )
+    return d_params, losses.reshape(-1)

@@ -153,24 +153,33 @@ def train_discriminator(cfg: PipelineConfig, pursuit_actor_params):
     dc = cfg.disc
     level_params = envs.stack_params([envs.curriculum_params(env.params, lv) for lv in cfg.levels])
 
+    td = dc.target == "td"
+
     def one_seed(key, actor_params):
         k_data, k_init, k_fit, k_test = jax.random.split(key, 4)
 
-        def collect(k, params):
-            roll = discriminator.rollout_policy(
+        def collect(k, params, next_obs=False):
+            return discriminator.rollout_policy(
                 env, params, lambda o: actor.apply(actor_params, o), k, dc.rollout_envs,
-                dc.rollout_steps, dc.rollout_noise,
+                dc.rollout_steps, dc.rollout_noise, next_obs,
             )  # fmt: skip
-            return discriminator.make_dataset(roll, dc.n_heads), roll.g
+
+        def flat(d):
+            return jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), d)
 
         n_levels = len(cfg.levels)
-        data, _ = jax.vmap(collect)(jax.random.split(k_data, n_levels), level_params)
-        data = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), data)
+        roll = jax.vmap(lambda k, p: collect(k, p, td))(
+            jax.random.split(k_data, n_levels), level_params
+        )
         d_params = discriminator.init_discriminator(k_init, dc, env.observation_size)
-        d_params, losses = discriminator.fit(k_fit, dc, data, d_params)
-        test, g_test = jax.vmap(collect)(jax.random.split(k_test, n_levels), level_params)
-        test = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), test)
-        g_rows = jnp.swapaxes(g_test, 1, 2).reshape(-1)
+        if td:
+            d_params, losses = discriminator.fit_td(k_fit, dc, roll, d_params)
+        else:
+            data = flat(jax.vmap(lambda r: discriminator.make_dataset(r, dc.n_heads))(roll))
+            d_params, losses = discriminator.fit(k_fit, dc, data, d_params)
+        test_roll = jax.vmap(collect)(jax.random.split(k_test, n_levels), level_params)
+        test = flat(jax.vmap(lambda r: discriminator.make_dataset(r, dc.n_heads))(test_roll))
+        g_rows = jnp.swapaxes(test_roll.g, 1, 2).reshape(-1)
         return d_params, losses, test, g_rows
 
     d_params, losses, test, g_rows = jax.jit(jax.vmap(one_seed))(
