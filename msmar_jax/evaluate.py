@@ -148,19 +148,21 @@ def _interval(m: dict) -> str:
     mean, (lo, hi) = m["mean"], m["ci95"]
     if mean is None or not np.isfinite(mean):
         return "inf"
-    return f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
+    digits = 1 if abs(mean) >= 10 else 3  # times in s, rates in [0, 1]
+    return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
 def format_table(records: list[dict], paired_diff: dict | None = None) -> str:
     """A readable table: one row per metric, one column per method (mean [95% CI])."""
-    head = f"{'metric':<18}" + "".join(f"{r['method']:>26}" for r in records)
+    w = 28
+    head = f"{'metric':<18}" + "".join(f"{r['method']:>{w}}" for r in records)
     if paired_diff is not None:
-        head += f"{'paired difference':>26}"
+        head += f"{'paired difference':>{w}}"
     lines = [head]
     for name in METRICS:
-        line = f"{name:<18}" + "".join(f"{_interval(r['metrics'][name]):>26}" for r in records)
+        line = f"{name:<18}" + "".join(f"{_interval(r['metrics'][name]):>{w}}" for r in records)
         if paired_diff is not None:
-            line += f"{_interval(paired_diff[name]) if name in paired_diff else '':>26}"
+            line += f"{_interval(paired_diff[name]) if name in paired_diff else '':>{w}}"
         lines.append(line)
     r0 = records[0]
     lines.append(f"({r0['seeds']} seeds x {r0['episodes']} held-out episodes; mean over seeds "

@@ -31,16 +31,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def pick_episode(ep) -> int:
-    """The first episode where recovery acted and the capture had no danger step; else one
-    where recovery acted; else one that captured; else 0."""
+    """Among captures with no danger step, the one where the recovery policy acted most;
+    else the episode where it acted most; else the first capture; else 0."""
     import numpy as np
 
-    acted = np.asarray(ep.recovery_steps) > 0
+    rec = np.asarray(ep.recovery_steps)
     clean = np.asarray(ep.success) & (np.asarray(ep.danger_steps) == 0)
-    for mask in (acted & clean, acted, np.asarray(ep.success)):
-        if mask.any():
-            return int(np.argmax(mask))
-    return 0
+    if (clean & (rec > 0)).any():
+        return int(np.argmax(np.where(clean, rec, -1)))
+    if (rec > 0).any():
+        return int(np.argmax(rec))
+    return int(np.argmax(ep.success)) if np.asarray(ep.success).any() else 0
 
 
 def run(args) -> int:
