@@ -22,6 +22,7 @@ import pathlib
 import shutil
 import sys
 import time
+import tomllib
 
 import jax
 import jax.numpy as jnp
@@ -269,8 +270,11 @@ class Trainer:
             raise TrainingFailure(
                 f"{where}: damaged checkpoint, metadata unreadable ({type(exc).__name__})"
             ) from exc
-        saved = meta.get("config")
-        if saved != config.dumps(self.cfg):
+        try:  # parsed, so fields added later with their default still match
+            saved = config.resolve(tomllib.loads(meta.get("config", "")), str(where))
+        except (tomllib.TOMLDecodeError, ValueError):
+            saved = None
+        if saved != self.cfg:
             raise TrainingFailure(
                 f"{where}: checkpoint was written with another config "
                 f"than {self.run_dir / run_io.CONFIG_FILE}"
@@ -495,7 +499,7 @@ class Trainer:
         finally:
             self.progress.close()
             log.close()
-        result = extra["evaluation"]
+        result = {**extra["evaluation"], "discriminator": extra.get("discriminator")}
         run_io.write_json_atomic(self.run_dir / "evaluation.json", result)
         run_io.save_params(self.run_dir, self.final_params(state))
         return result
