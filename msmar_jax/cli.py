@@ -48,7 +48,11 @@ def int_in(lo: int, hi: int | None = None):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="msmar", description=__doc__.splitlines()[0])
+    parser = Parser(
+        prog="msmar",
+        description="msmar-jax: train, evaluate and render MSMAR-RL runs; benchmarks. "
+        "Exit status 0 ok, 2 usage or configuration error, 1 run-time failure.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                 parser_class=Parser)  # fmt: skip
     for name, (module, help_text) in COMMANDS.items():

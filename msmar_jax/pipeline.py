@@ -43,8 +43,8 @@ class PipelineConfig:
     train_scenario: str = "mixed"
     levels: tuple[int, ...] = (0, 1, 2, 3)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=10)
-    recovery: recovery.RecoveryConfig = recovery.RecoveryConfig()
-    recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(gamma=0.95, epsilon=-0.1)
+    recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(crash_penalty=-50.0)
+    recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(actor_lr=1e-4, gamma=0.95, epsilon=-0.1)
     recovery_warmup_chunks: int = 4
     recovery_demo: str = "shield"  # warm-up recovery actions: "shield" + noise, or "random"
     recovery_chunks_per_level: int = 20
