@@ -78,12 +78,8 @@ def make_chunk(
         if learn:
             action = actor.apply(runner.learner.actor_params, obs)
             action = ddpg.explore(k_act, action, hyper.noise_std)
-        elif demo_policy is not None:
-            gs = runner.env_state.pipeline_state
-            action = jax.vmap(lambda s: demo_policy(env.config, params, s))(gs)
-            action = ddpg.explore(k_act, action, hyper.noise_std)
         else:
-            action = jax.random.uniform(k_act, (cfg.envs_per_seed, 3), minval=-1.0, maxval=1.0)
+            action = warmup_actions(env, params, runner.env_state, k_act, hyper, demo_policy)
         env_state, stepped = env_step(env, runner.env_state, action, params)
         buf = replay.add(runner.buffer, transition(obs, action, stepped))
         learner, metrics = runner.learner, {}
@@ -98,6 +94,15 @@ def make_chunk(
         return runner, summarise(metrics)
 
     return chunk
+
+
+def warmup_actions(env, params, env_state: EnvState, key, hyper: ddpg.Hyper, demo_policy):
+    """Warm-up actions [E, 3]: `demo_policy(env_config, env_params, game_state)` with the
+    exploration noise, or (demo_policy None) uniform random in [-1, 1]."""
+    if demo_policy is None:
+        return jax.random.uniform(key, (env_state.obs.shape[0], 3), minval=-1.0, maxval=1.0)
+    demo = jax.vmap(lambda s: demo_policy(env.config, params, s))(env_state.pipeline_state)
+    return ddpg.explore(key, demo, hyper.noise_std)
 
 
 def update_many(cfg, learner, buf, key, hyper, critic_loss_fn=ddpg.critic_loss):

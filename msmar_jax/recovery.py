@@ -18,7 +18,14 @@ from flax import struct
 
 import envs
 from msmar_jax import checks, ddpg, discriminator, replay
-from msmar_jax.pursuit import env_reset, env_step, episode_metrics, summarise, update_many
+from msmar_jax.pursuit import (
+    env_reset,
+    env_step,
+    episode_metrics,
+    summarise,
+    update_many,
+    warmup_actions,
+)
 
 COSTS = ("g", "g_clamped")
 
@@ -107,12 +114,8 @@ def make_recovery_chunk(
         )  # fmt: skip
         if learn:
             a_r = ddpg.explore(k_act, a_r, hyper.noise_std)
-        elif demo_policy is not None:
-            gs = runner.env_state.pipeline_state
-            a_r = jax.vmap(lambda s: demo_policy(env.config, params, s))(gs)
-            a_r = ddpg.explore(k_act, a_r, hyper.noise_std)
         else:
-            a_r = jax.random.uniform(k_act, (n, 3), minval=-1.0, maxval=1.0)
+            a_r = warmup_actions(env, params, runner.env_state, k_act, hyper, demo_policy)
         action = jnp.where(switch[:, None], a_r, a_p)
         env_state, stepped = env_step(env, runner.env_state, action, params)
         buf = replay.add(runner.buffer, recovery_transition(cfg, obs, action, stepped), switch)
