@@ -28,7 +28,13 @@ class PipelineConfig:
     """One training run of every seed: the three stages, their budgets and the evaluation.
     Budgets are chunks of `chunk_steps` scan steps of all envs of a run (env steps per
     chunk = chunk_steps x envs_per_seed). Defaults are the 'full' profile of
-    experiments/configs/msmar.toml."""
+    experiments/configs/msmar.toml.
+
+    Departures from DESIGN.md, both switchable: the stage-1 warm-up fills the replay with
+    the scripted lead pursuit's actions plus noise (`pursuit_demo="lead"`), and the
+    stage-3 warm-up with the H = 5 look-ahead shield's (`recovery_demo="shield"`); the
+    spec's uniform random warm-up is `"random"`. Both scripted pursuers are also the
+    references the learned policies are compared with."""
 
     method: str = "msmar"
     seeds: int = 8
