@@ -1,14 +1,15 @@
 """The three training stages and the evaluation, for many seeds at once (DESIGN.md §3.5).
 
-Each stage runs jitted chunks `jax.vmap`ped over seeds; a thin Python loop between
-chunks reports progress. Curriculum levels are traced env params, so moving between
-levels does not recompile. Stages 1 and 2 are shared by every method that uses them.
+Each stage is built from jitted chunks `jax.vmap`ped over seeds (`pursuit_chunk_fn`,
+`recovery_chunk_fn`) and one jitted stage-2 call; `msmar_jax.trainer` runs them with
+checkpoints, logs and progress between chunks. Curriculum levels are traced env params,
+so moving between levels does not recompile. Stages 1 and 2 are shared by every method
+that uses them (`msmar train --from`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -103,10 +104,6 @@ class PipelineConfig:
         so every policy reads the same observation layout)."""
         return envs.make(scenario or self.eval_scenario, evader=evader or self.eval_evader,
                          max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
-
-
-def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def seed_keys(seeds: int, stage: int) -> jax.Array:
