@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import pathlib
 import sys
 
 COMMANDS = {
@@ -45,6 +46,17 @@ def int_in(lo: int, hi: int | None = None):
         return value
 
     return parse
+
+
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    """RUN_DIR and the env choices shared by the commands that read a trained run."""
+    from envs.params import EVADERS, SCENARIOS
+
+    parser.add_argument("run_dir", type=pathlib.Path, help="a run directory of msmar train")
+    parser.add_argument("--scenario", choices=SCENARIOS, default=None,
+                        help="env scenario (default the run's eval_scenario)")  # fmt: skip
+    parser.add_argument("--evader", choices=EVADERS, default=None,
+                        help="evader (default the run's eval_evader)")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -6,24 +6,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 
-from envs.params import EVADERS, SCENARIOS
-from msmar_jax.cli import int_in
+from msmar_jax.cli import add_run_options, int_in
 
 BLOCKS = {"test": 0, "validation": 2}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", type=pathlib.Path, help="a run directory of msmar train")
+    add_run_options(parser)
     parser.add_argument(
         "--episodes",
         type=int_in(1),
         default=None,
         help="episodes per seed (default the run's eval_episodes)",
     )
-    parser.add_argument("--scenario", choices=SCENARIOS, default=None)
-    parser.add_argument("--evader", choices=EVADERS, default=None)
     parser.add_argument(
         "--policy",
         choices=("combined", "pursuit"),

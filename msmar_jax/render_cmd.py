@@ -9,22 +9,19 @@ import argparse
 import json
 import pathlib
 
-from envs.params import EVADERS, SCENARIOS
-from msmar_jax.cli import int_in
+from msmar_jax.cli import add_run_options, int_in
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", type=pathlib.Path, help="a run directory of msmar train")
+    add_run_options(parser)
     parser.add_argument(
         "--episode",
         type=int_in(0),
         default=None,
-        help="evaluation episode (default: the first where the recovery "
-        "policy acted and the pursuer captured with no danger step)",
+        help="evaluation episode (default: the capture with no danger step where the "
+        "recovery policy acted most)",
     )
     parser.add_argument("--seed", type=int_in(0), default=0, help="which trained seed")
-    parser.add_argument("--scenario", choices=SCENARIOS, default=None)
-    parser.add_argument("--evader", choices=EVADERS, default=None)
     parser.add_argument(
         "--out", type=pathlib.Path, default=None, help="PNG path (default RUN_DIR/render.png)"
     )
