@@ -37,10 +37,14 @@ class RecoveryConfig:
     ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
     cost: str = "g"
     crash_penalty: float = -20.0
+    # Departure from DESIGN.md §3.4 when > 0: reward += closing_weight (R - R') / 1000 m,
+    # the range closed in the step, so that escapes keep the evader in front.
+    closing_weight: float = 0.0
 
     def __post_init__(self):
         checks.one_of(self, "cost", COSTS)
         checks.in_range(self, "crash_penalty", -1e6, 0.0)
+        checks.in_range(self, "closing_weight", 0.0, 1e3)
 
 
 @struct.dataclass
@@ -70,11 +74,18 @@ def combined_action(
     return a_p, a_r, switch
 
 
-def recovery_transition(cfg: RecoveryConfig, obs, action, stepped: EnvState) -> ddpg.Transition:
+def recovery_transition(
+    cfg: RecoveryConfig, state: EnvState, action, stepped: EnvState
+) -> ddpg.Transition:
+    """The transition state -> stepped with the recovery reward -C(s') + crash penalty (+
+    the closing term)."""
     cost = stepped.metrics["g"]
     if cfg.cost == "g_clamped":
         cost = jnp.maximum(cost, 0.0)
     reward = -cost + cfg.crash_penalty * stepped.metrics["crash"]
+    closed = (state.metrics["range"] - stepped.metrics["range"]) / 1000.0
+    reward = reward + cfg.closing_weight * closed
+    obs = state.obs
     return ddpg.Transition(
         obs=obs, action=action, reward=reward, next_obs=stepped.obs,
         terminated=stepped.info["terminated"],
@@ -88,7 +99,7 @@ def init_recovery(
     learner = ddpg.init_ddpg(k_learner, cfg.ddpg, env.observation_size)
     env_state = env_reset(env, k_env, cfg.ddpg.envs_per_seed, params)
     one = jax.tree.map(lambda a: a[0], env_state)
-    example = recovery_transition(cfg, one.obs, jnp.zeros((3,)), one)
+    example = recovery_transition(cfg, one, jnp.zeros((3,)), one)
     buffer = replay.init_replay(example, cfg.ddpg.buffer_capacity)
     return RecoveryRunner(learner, env_state, buffer, k_run, jnp.int32(0))
 
@@ -118,7 +129,8 @@ def make_recovery_chunk(
             a_r = warmup_actions(env, params, runner.env_state, k_act, hyper, demo_policy)
         action = jnp.where(switch[:, None], a_r, a_p)
         env_state, stepped = env_step(env, runner.env_state, action, params)
-        buf = replay.add(runner.buffer, recovery_transition(cfg, obs, action, stepped), switch)
+        transition = recovery_transition(cfg, runner.env_state, action, stepped)
+        buf = replay.add(runner.buffer, transition, switch)
         learner, metrics = runner.learner, {}
         if learn:
             learner, metrics = update_many(cfg.ddpg, learner, buf, k_update, hyper)

@@ -49,8 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=pathlib.Path,
         default=None,
         metavar="RUN_DIR",
-        help="reuse stages 1-2 (pursuit policy, "
-        "discriminator) of RUN_DIR, whose config must agree on them",
+        help="reuse stages 1-2 (pursuit policy, discriminator) of RUN_DIR, whose config "
+        "must agree on them, or only stage 1 when the discriminator's keys differ",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress output")
 

@@ -32,12 +32,14 @@ import tqdm
 from msmar_jax import config, evaluate, pipeline, recovery, run_io
 
 CHECKPOINTS = "checkpoints"
-# PipelineConfig keys that decide stages 1 and 2 (the env of stage 2 included)
-SHARED_KEYS = (
+# PipelineConfig keys that decide stage 1, and those that decide stage 2 besides them
+# (the env of stage 2 included)
+STAGE1_KEYS = (
     "seeds", "chunk_steps", "pursuit_evader", "pursuit", "pursuit_hyper",
-    "pursuit_warmup_chunks", "pursuit_demo", "pursuit_chunks", "train_scenario", "levels",
-    "disc", "eval_evader",
+    "pursuit_warmup_chunks", "pursuit_demo", "pursuit_chunks",
 )  # fmt: skip
+STAGE2_KEYS = ("train_scenario", "levels", "disc", "eval_evader")
+SHARED_KEYS = STAGE1_KEYS + STAGE2_KEYS
 TIMING_KEYS = ("wall_s", "env_steps_per_s")  # the only run-dependent fields of a row
 
 
@@ -430,34 +432,40 @@ class Trainer:
             state[f"{stage}_actor"] = state.pop(f"{stage}_runner").learner.actor_params
         return state
 
-    def disc_step(self) -> int:
-        """Tasks done at the end of stage 2 (the discriminator)."""
-        return next(i + 1 for i, t in enumerate(self.tasks) if t.stage == "disc")
+    def stage_step(self, stage: str) -> int:
+        """Tasks done at the end of `stage` (pursuit or disc)."""
+        return 1 + max(i for i, t in enumerate(self.tasks) if t.stage == stage)
 
     def from_run(self, source) -> tuple[dict, dict]:
         """State and metrics rows after stage 2 of another run whose stages 1 and 2 have the
-        same config (DESIGN.md §3.5: stages 1 and 2 are shared by every method)."""
+        same config (DESIGN.md §3.5: stages 1 and 2 are shared by every method), or after
+        its stage 1 when only stage 2's keys differ (then the discriminator is trained
+        anew, e.g. for another horizon n)."""
         source = pathlib.Path(source).resolve()
         other = run_io.load_config(source)
-        differ = [k for k in config.diff(other, self.cfg) if k.split(".")[0] in SHARED_KEYS]
-        if differ:
+        differ = config.diff(other, self.cfg)
+        differ1 = [k for k in differ if k.split(".")[0] in STAGE1_KEYS]
+        if differ1:
             raise config.ConfigError(
-                f"{source / run_io.CONFIG_FILE}: its stages 1-2 differ from this config in "
-                f"{', '.join(differ)}; --from needs them equal"
+                f"{source / run_io.CONFIG_FILE}: its stage 1 differs from this config in "
+                f"{', '.join(differ1)}; --from needs them equal"
             )
+        shared = "pursuit" if any(k.split(".")[0] in STAGE2_KEYS for k in differ) else "disc"
         donor = Trainer(other, source, progress=False)
-        step = donor.disc_step()
+        step = donor.stage_step(shared)
         mngr = donor._manager()
         if step not in mngr.all_steps():
             raise TrainingFailure(
-                f"{donor.ckpt_dir / str(step)}: no checkpoint at the end "
-                "of stage 2 (has that run finished its discriminator?)"
+                f"{donor.ckpt_dir / str(step)}: no checkpoint at the end of stage "
+                f"{shared} (has that run finished it?)"
             )
-        state, meta = donor.restore(mngr, step)
+        state, donor_meta = donor.restore(mngr, step)
         meta = {
-            "done": step, "rows": meta["rows"], "config": config.dumps(self.cfg),
-            "discriminator": meta.get("discriminator"), "stages_1_2_from": str(source),
+            "done": step, "rows": donor_meta["rows"][:step], "config": config.dumps(self.cfg),
+            "reused": {"run": str(source), "through_stage": shared},
         }  # fmt: skip
+        if shared == "disc":
+            meta["discriminator"] = donor_meta.get("discriminator")
         return state, meta
 
     def run(self, resume: bool = False, from_run=None) -> dict:

@@ -154,3 +154,26 @@ def test_run_episodes_reach_avoid_matches_success_without_danger():
     np.testing.assert_array_equal(ep.reach_avoid, ep.success & (ep.danger_steps == 0))
     assert np.all(ep.steps <= 200) and np.all(ep.steps >= 1)
     assert np.all(ep.recovery_steps <= ep.steps)
+
+
+@pytest.mark.parametrize("cost", ["g", "g_clamped"])
+def test_recovery_reward_by_hand(cost):
+    """-C(s') + crash penalty + closing_weight (R - R') / 1000 m, on hand-set metrics."""
+    from msmar_jax import recovery
+
+    env = envs.make("spheres_paper", evader="flee")
+    s = env.reset(jax.random.PRNGKey(0))
+    metrics = {k: jnp.float32(0.0) for k in s.metrics}
+    s = s.replace(metrics={**metrics, "range": jnp.float32(5000.0)})
+    rows = [(-0.4, 0.0, 4700.0), (0.3, 0.0, 5200.0), (1.0, 1.0, 4000.0)]
+    cfg = recovery.RecoveryConfig(cost=cost, crash_penalty=-50.0, closing_weight=0.5)
+    for g, crash, r_next in rows:
+        nxt = s.replace(
+            metrics={**metrics, "g": jnp.float32(g), "crash": jnp.float32(crash),
+                     "range": jnp.float32(r_next)},
+        )  # fmt: skip
+        t = recovery.recovery_transition(cfg, s, jnp.zeros(3), nxt)
+        c = max(g, 0.0) if cost == "g_clamped" else g
+        want = -c - 50.0 * crash + 0.5 * (5000.0 - r_next) / 1000.0
+        np.testing.assert_allclose(float(t.reward), want, rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(t.obs), np.asarray(s.obs))

@@ -353,5 +353,22 @@ def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
     )
 
     code, err = _cli(["train", str(work[0] / "tiny.toml"), "--from", str(finished),
-                      "--set", "disc.n_heads=2", "--out", str(tmp_path / "x")])  # fmt: skip
-    assert code == 2 and "disc.n_heads" in err and "--from needs them equal" in err
+                      "--set", "pursuit_chunks=3", "--out", str(tmp_path / "x")])  # fmt: skip
+    assert code == 2 and "pursuit_chunks" in err and "--from needs them equal" in err
+
+
+def test_from_with_another_discriminator_reuses_stage_1_only(work, finished, tmp_path):
+    out = tmp_path / "n2"
+    proc = _train(work, out, "--from", str(finished), "--set", "disc.n_heads=2")
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    mine, theirs = _rows(out), _rows(finished)
+    n = next(i for i, r in enumerate(theirs) if r["stage"] == "disc")
+    assert mine[:n] == theirs[:n]  # stage 1 copied
+    assert mine[n]["stage"] == "disc" and mine[n] != theirs[n]  # stage 2 trained anew
+    _, a = run_io.load_run(finished)
+    _, b = run_io.load_run(out)
+    for x, y in zip(jax.tree.leaves(a["pursuit"]), jax.tree.leaves(b["pursuit"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    heads = [np.shape(leaf)[-1] for leaf in jax.tree.leaves(b["disc"])]
+    assert heads[-1] == 2 and [np.shape(x)[-1] for x in jax.tree.leaves(a["disc"])][-1] == 3
