@@ -98,13 +98,15 @@ class Hyper:
 @struct.dataclass
 class Transition:
     """Replay item: obs [OBS], action [3], reward [], next_obs [OBS], terminated [] (1 on
-    capture/crash; a truncation is not a termination, so it bootstraps)."""
+    capture/crash; a truncation is not a termination, so it bootstraps); demo_action [3]
+    (optional): a demonstrator's action at obs, for the actor's behaviour-cloning term."""
 
     obs: jax.Array
     action: jax.Array
     reward: jax.Array
     next_obs: jax.Array
     terminated: jax.Array
+    demo_action: jax.Array | None = None
 
 
 @struct.dataclass
@@ -156,12 +158,22 @@ def critic_loss(
 
 
 def actor_loss(
-    actor_params, critic_params, batch: Transition, *, actor: Actor, critic: Critic
-) -> tuple[jax.Array, Metrics]:
-    """-mean Q(s, pi(s))."""
-    q = critic.apply(critic_params, batch.obs, actor.apply(actor_params, batch.obs))
+    actor_params, critic_params, batch: Transition, *, actor: Actor, critic: Critic,
+    bc_weight: float = 0.0,
+) -> tuple[jax.Array, Metrics]:  # fmt: skip
+    """-mean Q(s, pi(s)); with bc_weight > 0 and demo actions in the batch, plus the
+    behaviour-cloning term bc_weight |Q| mean (pi(s) - a_demo)^2, |Q| = mean |Q(s, pi(s))|
+    held constant (TD3+BC's scale-free weighting, Fujimoto & Gu 2021, bc_weight = 1 /
+    alpha)."""
+    pi = actor.apply(actor_params, batch.obs)
+    q = critic.apply(critic_params, batch.obs, pi)
     loss = -jnp.mean(q)
-    return loss, {"actor_loss": loss}
+    metrics = {}
+    if bc_weight > 0.0 and batch.demo_action is not None:
+        bc = jnp.mean((pi - batch.demo_action) ** 2)
+        loss = loss + bc_weight * jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) * bc
+        metrics["bc_loss"] = bc
+    return loss, {"actor_loss": loss, **metrics}
 
 
 def apply_gradients(cfg: DDPGConfig, params, opt_state, grads, lr):
@@ -172,9 +184,10 @@ def apply_gradients(cfg: DDPGConfig, params, opt_state, grads, lr):
 
 def update(
     cfg: DDPGConfig, state: DDPGState, batch: Transition, hyper: Hyper,
-    critic_loss_fn=critic_loss,
+    critic_loss_fn=critic_loss, bc_weight: float = 0.0,
 ) -> tuple[DDPGState, Metrics]:  # fmt: skip
-    """One critic step, one actor step, then Polyak averaging of both targets."""
+    """One critic step, one actor step (`bc_weight`: see :func:`actor_loss`), then Polyak
+    averaging of both targets."""
     chex.assert_shape(batch.reward, (cfg.batch_size,))
     actor, critic = cfg.actor(batch.action.shape[-1]), cfg.critic()
     c_grads, c_metrics = jax.grad(critic_loss_fn, has_aux=True)(
@@ -185,7 +198,12 @@ def update(
         cfg, state.critic_params, state.critic_opt_state, c_grads, hyper.critic_lr
     )
     a_grads, a_metrics = jax.grad(actor_loss, has_aux=True)(
-        state.actor_params, critic_params, batch, actor=actor, critic=critic
+        state.actor_params,
+        critic_params,
+        batch,
+        actor=actor,
+        critic=critic,
+        bc_weight=bc_weight,
     )
     actor_params, actor_opt = apply_gradients(
         cfg, state.actor_params, state.actor_opt_state, a_grads, hyper.actor_lr

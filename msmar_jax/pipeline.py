@@ -201,7 +201,8 @@ def discriminator_scores(cfg: PipelineConfig, d_params, held_out, epsilon: float
 
 def recovery_replay_bytes(cfg: PipelineConfig) -> int:
     """Bytes of the recovery replay buffers of all runs (DESIGN.md §3.5 estimate)."""
-    item = replay.item_bytes({"o": jnp.zeros(2 * cfg.train_env().observation_size + 6)})
+    floats = 2 * cfg.train_env().observation_size + 6 + 3 * (cfg.recovery.bc_weight > 0)
+    item = replay.item_bytes({"o": jnp.zeros(floats)})
     return cfg.seeds * cfg.recovery.ddpg.buffer_capacity * item
 
 
@@ -218,9 +219,10 @@ def recovery_chunk_fn(cfg: PipelineConfig, learn: bool):
     level is a traced env param, so every level runs the same compiled chunk."""
     env = cfg.train_env()
     hyper = cfg.recovery_hyper.make().stack(cfg.seeds)
-    demo = reference.shield_policy(SHIELD_HORIZON) if cfg.recovery_demo == "shield" else None
+    shield = reference.shield_policy(SHIELD_HORIZON)
+    demo = shield if cfg.recovery_demo == "shield" else None
     chunk = recovery.make_recovery_chunk(
-        env, cfg.recovery, cfg.disc, cfg.pursuit, cfg.chunk_steps, learn, demo
+        env, cfg.recovery, cfg.disc, cfg.pursuit, cfg.chunk_steps, learn, demo, shield
     )
     fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, 0, None)), donate_argnums=0)
     return lambda runner, frozen, level: fn(

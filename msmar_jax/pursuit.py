@@ -105,12 +105,12 @@ def warmup_actions(env, params, env_state: EnvState, key, hyper: ddpg.Hyper, dem
     return ddpg.explore(key, demo, hyper.noise_std)
 
 
-def update_many(cfg, learner, buf, key, hyper, critic_loss_fn=ddpg.critic_loss):
+def update_many(cfg, learner, buf, key, hyper, critic_loss_fn=ddpg.critic_loss, bc_weight=0.0):
     """cfg.updates_per_step DDPG updates on fresh samples; metrics averaged."""
 
     def one(learner, k):
         batch = replay.sample(buf, k, cfg.batch_size)
-        return ddpg.update(cfg, learner, batch, hyper, critic_loss_fn)
+        return ddpg.update(cfg, learner, batch, hyper, critic_loss_fn, bc_weight)
 
     learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, cfg.updates_per_step))
     return learner, jax.tree.map(jnp.mean, metrics)

@@ -40,11 +40,16 @@ class RecoveryConfig:
     # Departure from DESIGN.md §3.4 when > 0: reward += closing_weight (R - R') / 1000 m,
     # the range closed in the step, so that escapes keep the evader in front.
     closing_weight: float = 0.0
+    # Departure from DESIGN.md §3.4 when > 0: the actor loss adds a behaviour-cloning term
+    # toward the scripted look-ahead shield's action at each stored state (ddpg.actor_loss;
+    # the shield is queried in training only, the learned actor acts alone at test time).
+    bc_weight: float = 0.0
 
     def __post_init__(self):
         checks.one_of(self, "cost", COSTS)
         checks.in_range(self, "crash_penalty", -1e6, 0.0)
         checks.in_range(self, "closing_weight", 0.0, 1e3)
+        checks.in_range(self, "bc_weight", 0.0, 1e3)
 
 
 @struct.dataclass
@@ -75,10 +80,10 @@ def combined_action(
 
 
 def recovery_transition(
-    cfg: RecoveryConfig, state: EnvState, action, stepped: EnvState
+    cfg: RecoveryConfig, state: EnvState, action, stepped: EnvState, demo_action=None
 ) -> ddpg.Transition:
     """The transition state -> stepped with the recovery reward -C(s') + crash penalty (+
-    the closing term)."""
+    the closing term); `demo_action`: the demonstrator's action at state (bc only)."""
     cost = stepped.metrics["g"]
     if cfg.cost == "g_clamped":
         cost = jnp.maximum(cost, 0.0)
@@ -89,6 +94,7 @@ def recovery_transition(
     return ddpg.Transition(
         obs=obs, action=action, reward=reward, next_obs=stepped.obs,
         terminated=stepped.info["terminated"],
+        demo_action=demo_action if cfg.bc_weight > 0.0 else None,
     )  # fmt: skip
 
 
@@ -99,22 +105,30 @@ def init_recovery(
     learner = ddpg.init_ddpg(k_learner, cfg.ddpg, env.observation_size)
     env_state = env_reset(env, k_env, cfg.ddpg.envs_per_seed, params)
     one = jax.tree.map(lambda a: a[0], env_state)
-    example = recovery_transition(cfg, one, jnp.zeros((3,)), one)
+    example = recovery_transition(cfg, one, jnp.zeros((3,)), one, jnp.zeros((3,)))
     buffer = replay.init_replay(example, cfg.ddpg.buffer_capacity)
     return RecoveryRunner(learner, env_state, buffer, k_run, jnp.int32(0))
 
 
 def make_recovery_chunk(
     env: envs.PursuitEnv, cfg: RecoveryConfig, disc_cfg, pursuit_cfg: ddpg.DDPGConfig,
-    steps: int, learn: bool, demo_policy=None,
+    steps: int, learn: bool, demo_policy=None, bc_policy=None,
 ):  # fmt: skip
     """chunk(runner, frozen, hyper, env_params) -> (runner, metrics). With learn=False
     nothing is updated (warm-up) and the recovery actions are uniform random, or
     `demo_policy(env_config, env_params, game_state) -> action [3]` (e.g. the look-ahead
     shield of envs.reference) with the exploration noise, filling the replay with
-    demonstrations of escapes."""
+    demonstrations of escapes. With cfg.bc_weight > 0, `bc_policy` (same signature) gives
+    the demonstrator's action stored with every recovery transition."""
+    if cfg.bc_weight > 0.0 and bc_policy is None:
+        raise ValueError("recovery.bc_weight > 0 needs a bc_policy (the demonstrator)")
     pursuit_actor, rec_actor = pursuit_cfg.actor(), cfg.ddpg.actor()
     n = cfg.ddpg.envs_per_seed
+
+    def demonstrate(params, env_state):
+        if cfg.bc_weight == 0.0:
+            return None
+        return jax.vmap(lambda s: bc_policy(env.config, params, s))(env_state.pipeline_state)
 
     def body(runner: RecoveryRunner, _, frozen: Frozen, hyper: ddpg.Hyper, params):
         key, k_act, k_update = jax.random.split(runner.key, 3)
@@ -129,11 +143,14 @@ def make_recovery_chunk(
             a_r = warmup_actions(env, params, runner.env_state, k_act, hyper, demo_policy)
         action = jnp.where(switch[:, None], a_r, a_p)
         env_state, stepped = env_step(env, runner.env_state, action, params)
-        transition = recovery_transition(cfg, runner.env_state, action, stepped)
+        demo = demonstrate(params, runner.env_state)
+        transition = recovery_transition(cfg, runner.env_state, action, stepped, demo)
         buf = replay.add(runner.buffer, transition, switch)
         learner, metrics = runner.learner, {}
         if learn:
-            learner, metrics = update_many(cfg.ddpg, learner, buf, k_update, hyper)
+            learner, metrics = update_many(
+                cfg.ddpg, learner, buf, k_update, hyper, bc_weight=cfg.bc_weight
+            )
         metrics = {
             **metrics, **episode_metrics(stepped),
             "switch_fraction": jnp.mean(switch), "danger": jnp.mean(stepped.metrics["danger"]),

@@ -177,3 +177,51 @@ def test_recovery_reward_by_hand(cost):
         want = -c - 50.0 * crash + 0.5 * (5000.0 - r_next) / 1000.0
         np.testing.assert_allclose(float(t.reward), want, rtol=1e-6)
         np.testing.assert_array_equal(np.asarray(t.obs), np.asarray(s.obs))
+
+
+def test_actor_loss_bc_term_by_hand():
+    """-mean Q + w mean|Q| mean (pi - a_demo)^2 with |Q| held constant; w = 0 or no demo
+    actions give the plain DDPG loss."""
+    state = ddpg.init_ddpg(jax.random.PRNGKey(3), CFG, OBS)
+    batch = _probe_batch(jax.random.PRNGKey(4), 1)
+    demo = jax.random.uniform(jax.random.PRNGKey(5), batch.action.shape, minval=-1, maxval=1)
+    actor, critic = CFG.actor(), CFG.critic()
+    pi = np.asarray(actor.apply(state.actor_params, batch.obs))
+    q = np.asarray(critic.apply(state.critic_params, batch.obs, pi))
+    kw = dict(actor=actor, critic=critic)
+    plain, _ = ddpg.actor_loss(state.actor_params, state.critic_params, batch, **kw)
+    np.testing.assert_allclose(float(plain), -q.mean(), rtol=1e-5)
+    with_demo = batch.replace(demo_action=demo)
+    loss, m = ddpg.actor_loss(state.actor_params, state.critic_params, with_demo,
+                              bc_weight=0.4, **kw)  # fmt: skip
+    bc = np.mean((pi - np.asarray(demo)) ** 2)
+    np.testing.assert_allclose(float(m["bc_loss"]), bc, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), -q.mean() + 0.4 * np.abs(q).mean() * bc, rtol=1e-5)
+    off, _ = ddpg.actor_loss(state.actor_params, state.critic_params, with_demo, **kw)
+    assert float(off) == float(plain)
+
+
+def test_bc_actor_imitates_demonstrator_on_probe():
+    """A large bc_weight pulls pi(s) to the demonstrator's action, a known function of s,
+    against the pull of a frozen random critic (critic_lr 0, so |Q| stays non-zero)."""
+    state = ddpg.init_ddpg(jax.random.PRNGKey(6), CFG, OBS)
+    hyper = ddpg.Hyper.make(actor_lr=3e-3, critic_lr=0.0)
+
+    def demo_of(obs):
+        return jnp.stack([0.5 * jnp.tanh(obs[:, 1]), -0.3 + 0 * obs[:, 0], 0.2 * obs[:, 1]], 1)
+
+    def batch(k):
+        b = _probe_batch(k, 1)
+        return b.replace(demo_action=demo_of(b.obs))
+
+    @jax.jit
+    def train(state, key):
+        def body(state, k):
+            return ddpg.update(CFG, state, batch(k), hyper, bc_weight=100.0)[0], None
+
+        return jax.lax.scan(body, state, jax.random.split(key, 800))[0]
+
+    state = train(state, jax.random.PRNGKey(7))
+    b = batch(jax.random.PRNGKey(8))
+    pi = CFG.actor().apply(state.actor_params, b.obs)
+    assert float(jnp.max(jnp.abs(pi - b.demo_action))) < 0.1
