@@ -39,10 +39,13 @@ class Episodes:
 
 
 def run_episodes(
-    env: envs.PursuitEnv, params: envs.EnvParams, act, keys: jax.Array, max_steps: int
-) -> Episodes:
+    env: envs.PursuitEnv, params: envs.EnvParams, act, keys: jax.Array, max_steps: int,
+    return_rows: bool = False,
+) -> Episodes:  # fmt: skip
     """One episode per key; `act(obs [E, OBS], g [E]) -> (action [E, 3], recovery [E])`.
-    A finished env stays frozen (its later steps are ignored)."""
+    A finished env stays frozen (its later steps are ignored). `return_rows`: also the
+    per-step rows [T, E] (live, rec, l, g, danger, d_obs: the step's action was the
+    recovery policy's; its end state's values), as (episodes, rows)."""
     state = jax.vmap(lambda k: env.reset(k, params))(keys)
     e = keys.shape[0]
 
@@ -66,7 +69,7 @@ def run_episodes(
     l_seq = jnp.concatenate([start["l"][None], rows["l"]]).T  # [E, T+1], frozen after done
     g_seq = jnp.concatenate([start["g"][None], rows["g"]]).T
     value0 = targets.episode_reach_avoid_values(l_seq, g_seq)[:, 0]
-    return Episodes(
+    episodes = Episodes(
         success=final.metrics["success"] > 0,
         crash=final.metrics["crash"] > 0,
         danger_steps=jnp.sum(rows["danger"], axis=0),
@@ -75,6 +78,7 @@ def run_episodes(
         recovery_steps=jnp.sum(rows["rec"], axis=0),
         reach_avoid=value0 <= 0.0,
     )
+    return (episodes, rows) if return_rows else episodes
 
 
 def seed_aggregates(ep: Episodes, dt: float) -> dict[str, float]:
@@ -206,4 +210,33 @@ def trace_episode(env: envs.PursuitEnv, params: envs.EnvParams, act, key: jax.Ar
         "obstacles": gs0.obstacles,
         "success": bool(rows["success"][n - 1] > 0) if n else False,
         "crash": bool(rows["crash"][n - 1] > 0) if n else False,
+    }
+
+
+def danger_onsets(rows: dict, d_safe: float, max_lead: int = 20) -> dict:
+    """Where each episode's first danger step comes from, from `run_episodes(...,
+    return_rows=True)` rows [T, E] (host arrays): episodes with danger; of their first
+    danger steps, how many the recovery policy took, how many were an obstacle's danger
+    zone (d_obs < d_safe) rather than the altitude band; and the histogram of the switch's
+    lead, the consecutive recovery steps up to and including that step (0: the switch
+    was off; the last bin counts leads >= max_lead)."""
+    danger, rec = np.asarray(rows["danger"], bool), np.asarray(rows["rec"], bool)
+    d_obs = np.asarray(rows["d_obs"])
+    hit = danger.any(axis=0)
+    first = np.argmax(danger, axis=0)
+    lead = np.zeros(danger.shape[1], int)
+    for e in np.flatnonzero(hit):
+        t = first[e]
+        while t >= 0 and rec[t, e]:
+            lead[e] += 1
+            t -= 1
+    cols = np.flatnonzero(hit)
+    return {
+        "episodes": int(danger.shape[1]),
+        "with_danger": int(hit.sum()),
+        "first_during_recovery": int(rec[first[cols], cols].sum()),
+        "first_at_obstacle": int((d_obs[first[cols], cols] < d_safe).sum()),
+        "lead_histogram": np.bincount(np.minimum(lead[cols], max_lead), minlength=max_lead + 1)
+        .astype(int)
+        .tolist(),
     }

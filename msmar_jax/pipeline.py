@@ -21,7 +21,6 @@ from msmar_jax import checks, ddpg, discriminator, evaluate, pursuit, recovery, 
 METHODS = ("msmar",)  # the baselines of DESIGN.md §3.6 are not implemented yet
 PURSUIT_DEMOS = ("lead", "random")
 RECOVERY_DEMOS = ("shield", "random")
-SHIELD_HORIZON = 5  # look-ahead of the scripted shield that demonstrates escapes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +53,7 @@ class PipelineConfig:
     recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(actor_lr=1e-4, gamma=0.95, epsilon=-0.1)
     recovery_warmup_chunks: int = 4
     recovery_demo: str = "shield"  # warm-up recovery actions: "shield" + noise, or "random"
+    demo_horizon: int = 5  # look-ahead steps of the shield that demonstrates (warm-up, bc)
     recovery_chunks_per_level: int = 20
     eval_scenario: str = "spheres_paper"
     eval_evader: str = "flee"
@@ -65,7 +65,7 @@ class PipelineConfig:
         checks.one_of(self, "pursuit_demo", PURSUIT_DEMOS)
         checks.one_of(self, "recovery_demo", RECOVERY_DEMOS)
         checks.at_least(self, 1, "seeds", "chunk_steps", "checkpoint_every", "eval_episodes")
-        checks.at_least(self, 1, "pursuit_warmup_chunks", "recovery_warmup_chunks")
+        checks.at_least(self, 1, "pursuit_warmup_chunks", "recovery_warmup_chunks", "demo_horizon")
         checks.at_least(self, 0, "pursuit_chunks", "recovery_chunks_per_level")
         checks.one_of(self, "pursuit_evader", envs.EVADERS)
         checks.one_of(self, "eval_evader", envs.EVADERS)
@@ -219,7 +219,7 @@ def recovery_chunk_fn(cfg: PipelineConfig, learn: bool):
     level is a traced env param, so every level runs the same compiled chunk."""
     env = cfg.train_env()
     hyper = cfg.recovery_hyper.make().stack(cfg.seeds)
-    shield = reference.shield_policy(SHIELD_HORIZON)
+    shield = reference.shield_policy(cfg.demo_horizon)
     demo = shield if cfg.recovery_demo == "shield" else None
     chunk = recovery.make_recovery_chunk(
         env, cfg.recovery, cfg.disc, cfg.pursuit, cfg.chunk_steps, learn, demo, shield

@@ -225,3 +225,17 @@ def test_bc_actor_imitates_demonstrator_on_probe():
     b = batch(jax.random.PRNGKey(8))
     pi = CFG.actor().apply(state.actor_params, b.obs)
     assert float(jnp.max(jnp.abs(pi - b.demo_action))) < 0.1
+
+
+def test_danger_onsets_by_hand():
+    """Three episodes over 5 steps: no danger; first danger at t=3 in an obstacle's zone
+    after the switch fired at t=1 (lead 3); first danger at t=1 in the altitude band with
+    the switch off (lead 0)."""
+    f, t_ = False, True
+    danger = np.array([[f, f, f], [f, f, t_], [f, f, t_], [f, t_, f], [f, t_, f]])
+    rec = np.array([[t_, f, f], [f, t_, f], [f, t_, f], [f, t_, f], [f, f, f]])
+    d_obs = np.full((5, 3), 5000.0)
+    d_obs[3, 1] = 400.0
+    out = evaluate.danger_onsets({"danger": danger, "rec": rec, "d_obs": d_obs}, 1000.0, 4)
+    assert out == {"episodes": 3, "with_danger": 2, "first_during_recovery": 1,
+                   "first_at_obstacle": 1, "lead_histogram": [1, 0, 0, 1, 0]}  # fmt: skip
