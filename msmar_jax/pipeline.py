@@ -201,8 +201,10 @@ def discriminator_scores(cfg: PipelineConfig, d_params, held_out, epsilon: float
 
 def recovery_replay_bytes(cfg: PipelineConfig) -> int:
     """Bytes of the recovery replay buffers of all runs (DESIGN.md §3.5 estimate)."""
-    floats = 2 * cfg.train_env().observation_size + 6 + 3 * (cfg.recovery.bc_weight > 0)
-    item = replay.item_bytes({"o": jnp.zeros(floats)})
+    obs, scalar = jnp.zeros(cfg.train_env().observation_size), jnp.zeros(())
+    demo = jnp.zeros(3) if cfg.recovery.bc_weight > 0 else None
+    example = ddpg.Transition(obs, jnp.zeros(3), scalar, obs, scalar, demo)
+    item = replay.item_bytes(example)
     return cfg.seeds * cfg.recovery.ddpg.buffer_capacity * item
 
 

@@ -73,3 +73,20 @@ def test_mismatched_checkpoint_names_the_params(saved, tmp_path):
     (other / "params").symlink_to(run_dir / "params")
     with pytest.raises(ValueError, match="params"):
         run_io.load_run(other)
+
+
+@pytest.mark.parametrize("bc_weight", [0.0, 0.4])
+def test_replay_estimate_matches_the_allocated_buffers(bc_weight):
+    """DESIGN.md §3.5: the estimate made before allocating equals the recovery buffers'
+    bytes (with and without the stored demonstrator actions of bc)."""
+    import dataclasses
+
+    from msmar_jax import recovery
+
+    rec = recovery.RecoveryConfig(
+        ddpg=dataclasses.replace(CFG.recovery.ddpg, buffer_capacity=1000), bc_weight=bc_weight
+    )
+    cfg = dataclasses.replace(CFG, recovery=rec)
+    runner = jax.eval_shape(lambda: pipeline.init_recovery(cfg))
+    allocated = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(runner.buffer.items))
+    assert pipeline.recovery_replay_bytes(cfg) == allocated
