@@ -30,11 +30,15 @@ class PipelineConfig:
     chunk = chunk_steps x envs_per_seed). Defaults are the 'full' profile of
     experiments/configs/msmar.toml.
 
-    Departures from DESIGN.md, both switchable: the stage-1 warm-up fills the replay with
+    Departures from DESIGN.md, all switchable: the stage-1 warm-up fills the replay with
     the scripted lead pursuit's actions plus noise (`pursuit_demo="lead"`), and the
-    stage-3 warm-up with the H = 5 look-ahead shield's (`recovery_demo="shield"`); the
-    spec's uniform random warm-up is `"random"`. Both scripted pursuers are also the
-    references the learned policies are compared with."""
+    stage-3 warm-up with the look-ahead shield's (`recovery_demo="shield"`, look-ahead
+    `demo_horizon` steps); the spec's uniform random warm-up is `"random"`. The recovery
+    actor's loss adds a behaviour-cloning term toward that shield's action at each
+    stored state (`recovery.bc_weight`; 0 is the spec's DDPG loss). The shield needs the
+    game state, so it is queried in training only; the learned actor acts alone at test
+    time. Both scripted pursuers are also the references the learned policies are
+    compared with."""
 
     method: str = "msmar"
     seeds: int = 8
@@ -48,12 +52,12 @@ class PipelineConfig:
     pursuit_chunks: int = 130
     train_scenario: str = "mixed"
     levels: tuple[int, ...] = (0, 1, 2, 3)
-    disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=10)
-    recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(crash_penalty=-50.0)
+    disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=15)
+    recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(crash_penalty=-50.0, bc_weight=0.4)
     recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(actor_lr=1e-4, gamma=0.95, epsilon=-0.1)
     recovery_warmup_chunks: int = 4
     recovery_demo: str = "shield"  # warm-up recovery actions: "shield" + noise, or "random"
-    demo_horizon: int = 5  # look-ahead steps of the shield that demonstrates (warm-up, bc)
+    demo_horizon: int = 8  # look-ahead steps of the shield that demonstrates (warm-up, bc)
     recovery_chunks_per_level: int = 20
     eval_scenario: str = "spheres_paper"
     eval_evader: str = "flee"
