@@ -100,17 +100,21 @@ def worker(stage: str, seeds: int, chunks: int) -> dict:
         args = (ddpg.Hyper.make().stack(seeds), env.params)
         per_step_updates, n_envs = cfg.updates_per_step, cfg.envs_per_seed
     else:
+        from envs import reference
+        from msmar_jax import pipeline
+
+        defaults = pipeline.PipelineConfig()  # the default stage 3, behaviour cloning included
         env = envs.make("mixed", evader="flee")
-        rc = recovery.RecoveryConfig()
+        rc, dc = defaults.recovery, defaults.disc
         pc = ddpg.DDPGConfig(max_obstacles=0)
-        dc = discriminator.DiscriminatorConfig()
         keys = jax.random.split(jax.random.PRNGKey(0), seeds)
         runner = jax.jit(jax.vmap(lambda k: recovery.init_recovery(k, env, rc, env.params)))(keys)
         frozen = recovery.Frozen(
             jax.vmap(lambda k: ddpg.init_ddpg(k, pc, env.observation_size).actor_params)(keys),
             jax.vmap(lambda k: discriminator.init_discriminator(k, dc, env.observation_size))(keys),
         )
-        chunk = recovery.make_recovery_chunk(env, rc, dc, pc, steps, learn=True)
+        shield = reference.shield_policy(defaults.demo_horizon)
+        chunk = recovery.make_recovery_chunk(env, rc, dc, pc, steps, True, None, shield)
         fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, 0, None)))
         args = (frozen, ddpg.Hyper.make(gamma=0.95).stack(seeds), env.params)
         per_step_updates, n_envs = rc.ddpg.updates_per_step, rc.ddpg.envs_per_seed
