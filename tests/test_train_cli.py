@@ -28,6 +28,7 @@ pursuit_chunks = 2
 levels = [0, 1]
 recovery_warmup_chunks = 1
 recovery_chunks_per_level = 2
+demo_horizon = 2
 eval_episodes = 4
 eval_pursuit_evaders = ["straight"]
 
@@ -46,6 +47,9 @@ rollout_envs = 4
 rollout_steps = 40
 batch_size = 32
 fit_steps = 20
+
+[recovery]
+bc_weight = 0.0  # the cloned shield's compile time; bc is tested in test_learners
 
 [recovery.ddpg]
 actor_hidden = [16]
