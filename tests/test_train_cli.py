@@ -339,14 +339,20 @@ def test_a_subprocess_usage_error_has_no_traceback(work):
     assert len(proc.stderr.strip().splitlines()) == 1 and "invalid choice" in proc.stderr
 
 
-def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
-    out = tmp_path / "eps"
-    proc = _train(work, out, "--from", str(finished), "--set", "recovery_hyper.epsilon=0.05")
+def _train_from(work, finished, out, setting):
+    """A finished `--from` run with one `--set`: (its rows, the donor's rows, the index
+    of the donor's discriminator row)."""
+    proc = _train(work, out, "--from", str(finished), "--set", setting)
     _, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr
-    mine, theirs = _rows(out), _rows(finished)
-    n = next(i for i, r in enumerate(theirs) if r["stage"] == "disc") + 1
-    assert mine[:n] == theirs[:n]  # stages 1-2 copied, not retrained
+    theirs = _rows(finished)
+    return _rows(out), theirs, next(i for i, r in enumerate(theirs) if r["stage"] == "disc")
+
+
+def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
+    out = tmp_path / "eps"
+    mine, theirs, disc = _train_from(work, finished, out, "recovery_hyper.epsilon=0.05")
+    assert mine[: disc + 1] == theirs[: disc + 1]  # stages 1-2 copied, not retrained
     assert len(mine) == len(theirs)
     evaluation = json.loads((out / "evaluation.json").read_text())
     assert evaluation["epsilon"] == 0.05
@@ -363,13 +369,9 @@ def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
 
 def test_from_with_another_discriminator_reuses_stage_1_only(work, finished, tmp_path):
     out = tmp_path / "n2"
-    proc = _train(work, out, "--from", str(finished), "--set", "disc.n_heads=2")
-    _, stderr = proc.communicate(timeout=600)
-    assert proc.returncode == 0, stderr
-    mine, theirs = _rows(out), _rows(finished)
-    n = next(i for i, r in enumerate(theirs) if r["stage"] == "disc")
-    assert mine[:n] == theirs[:n]  # stage 1 copied
-    assert mine[n]["stage"] == "disc" and mine[n] != theirs[n]  # stage 2 trained anew
+    mine, theirs, disc = _train_from(work, finished, out, "disc.n_heads=2")
+    assert mine[:disc] == theirs[:disc]  # stage 1 copied
+    assert mine[disc]["stage"] == "disc" and mine[disc] != theirs[disc]  # stage 2 trained anew
     _, a = run_io.load_run(finished)
     _, b = run_io.load_run(out)
     for x, y in zip(jax.tree.leaves(a["pursuit"]), jax.tree.leaves(b["pursuit"]), strict=True):
