@@ -76,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from msmar_jax.integrity import DamagedFile
     from msmar_jax.trainer import TrainingFailure
 
     try:
@@ -83,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, ValueError) as exc:
         print(f"msmar {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except TrainingFailure as exc:
+    except (TrainingFailure, DamagedFile) as exc:
         print(f"msmar {args.command}: error: {exc}", file=sys.stderr)
         return 1
 

@@ -39,12 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from msmar_jax import evaluate, pipeline, run_io
+    from msmar_jax import evaluate, memory, pipeline, run_io
 
     if args.epsilon is not None and not -1.0 <= args.epsilon <= 1.0:
         raise ValueError(f"--epsilon={args.epsilon} must be in [-1, 1]")
     cfg, params = run_io.load_run(args.run_dir)
     episodes = args.episodes or cfg.eval_episodes
+    need = memory.evaluation_bytes(cfg, episodes) + memory.tree_bytes(params)
+    memory.check({"evaluate": need, "peak": need}, f"evaluating {episodes} episodes")
     per_seed = pipeline.evaluate_policy(
         cfg,
         params,

@@ -10,9 +10,12 @@ that uses them (`msmar train --from`).
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+import tqdm
 
 import envs
 from envs import reference
@@ -244,6 +247,7 @@ def recovery_plan(cfg: PipelineConfig) -> list[tuple[bool, int, int]]:
 
 
 POLICIES = ("combined", "pursuit")
+EVAL_BLOCK = 512  # evaluation episodes per compiled call (counted by msmar_jax.memory)
 
 
 def policy_fn(cfg: PipelineConfig, policy: str, params: dict, epsilon: float):
@@ -277,11 +281,17 @@ def evaluate_policy(
     eps = cfg.epsilon if epsilon is None else epsilon
     max_steps = int(env.params.max_steps)
 
-    def one(p):
-        return evaluate.run_episodes(env, env.params, policy_fn(cfg, policy, p, eps), keys,
+    def one(p, k):
+        return evaluate.run_episodes(env, env.params, policy_fn(cfg, policy, p, eps), k,
                                      max_steps)  # fmt: skip
 
-    result = jax.device_get(jax.jit(jax.vmap(one))(params))
+    # blocks of EVAL_BLOCK episodes bound the memory (msmar_jax.memory); a bar when many
+    run = jax.jit(jax.vmap(one, in_axes=(0, None)))
+    starts = range(0, keys.shape[0], EVAL_BLOCK)
+    bar = tqdm.tqdm(starts, desc=f"evaluate {policy}", unit="block", file=sys.stderr,
+                    disable=len(starts) < 2, leave=False)  # fmt: skip
+    parts = [jax.device_get(run(params, keys[i : i + EVAL_BLOCK])) for i in bar]
+    result = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *parts)
     dt = float(env.params.dt)
     seeds = jax.tree.leaves(params)[0].shape[0]
     return [evaluate.seed_aggregates(e, dt) for e in _per_seed(result, seeds)]

@@ -47,6 +47,7 @@ def run(args) -> int:
 
     from msmar_jax import discriminator, evaluate, pipeline, plotting, run_io
 
+    out = run_io.check_output_file(args.out or args.run_dir / "render.png")
     cfg, params = run_io.load_run(args.run_dir)
     if args.seed >= cfg.seeds:
         raise ValueError(f"--seed={args.seed} must be in [0, {cfg.seeds - 1}] for {args.run_dir}")
@@ -93,8 +94,10 @@ def run(args) -> int:
         epsilon=cfg.epsilon,
         title=title,
     )
-    out = args.out or args.run_dir / "render.png"
-    plotting.plot_episode(picture, out, **plotting.env_limits(env.params))
+    try:
+        plotting.plot_episode(picture, out, **plotting.env_limits(env.params))
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
     print(
         json.dumps(
             {

@@ -11,21 +11,73 @@ not match the config is an error naming the directory.
 
 from __future__ import annotations
 
+import fcntl
+import functools
 import json
 import math
 import os
 import pathlib
+import socket
+import sys
 import tempfile
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 import envs
-from msmar_jax import config, ddpg, discriminator, pipeline, recovery
+from msmar_jax import config, ddpg, discriminator, integrity, pipeline, recovery
 
 CONFIG_FILE = "config.toml"
 PARAMS_DIR = "params"
+LOCK_FILE = ".lock"
+
+
+class RunLock:
+    """One writer per run directory (DESIGN.md §6): an advisory `fcntl.flock` on
+    RUN_DIR/.lock, held until `release()` or the process ends (the kernel drops it then,
+    even after SIGKILL, so a lock file left behind by a dead process does not block).
+    The file names the holder (pid, host, command) for the refusal message. Readers
+    (`evaluate`, `render`) take no lock. flock is reliable on local file systems; on a
+    shared network file system (NFS, Lustre) it may not exclude writers on other hosts."""
+
+    def __init__(self, run_dir):
+        self.path = pathlib.Path(run_dir) / LOCK_FILE
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = self._holder()
+            os.close(self._fd)
+            raise config.ConfigError(
+                f"{self.path.parent}: in use by another writer ({holder}); wait for it to "
+                "finish, or choose another --out"
+            ) from None
+        os.ftruncate(self._fd, 0)
+        cmd = " ".join(os.path.basename(a) if i == 0 else a for i, a in enumerate(sys.argv))
+        os.write(self._fd, f"pid {os.getpid()} on {socket.gethostname()}: {cmd}\n".encode())
+
+    def _holder(self) -> str:
+        try:
+            text = self.path.read_text().strip()
+        except OSError:
+            text = ""
+        return text or "pid unknown"
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
 
 
 def write_text_atomic(path, text: str) -> None:
@@ -41,6 +93,21 @@ def write_text_atomic(path, text: str) -> None:
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def check_output_file(path, flag: str = "--out") -> pathlib.Path:
+    """`path` can be written as a file (its folder exists or can be made, is writable,
+    and `path` is not a directory), else ValueError naming the flag and the path."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path}: is a directory; give a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{flag} {path}: cannot create its folder ({exc.strerror})") from None
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ValueError(f"{flag} {path}: not writable")
+    return path
 
 
 def json_safe(obj):
@@ -63,9 +130,12 @@ def save_config(run_dir, cfg: pipeline.PipelineConfig) -> None:
 
 
 def save_params(run_dir, params: dict) -> None:
-    """params {pursuit, disc, recovery} [S, ...] as the orbax checkpoint `params/`."""
+    """params {pursuit, disc, recovery} [S, ...] as the orbax checkpoint `params/`, with
+    its content-hash manifest."""
+    path = pathlib.Path(run_dir).resolve() / PARAMS_DIR
     with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(pathlib.Path(run_dir).resolve() / PARAMS_DIR, params, force=True)
+        ckpt.save(path, params, force=True)
+    integrity.write_manifest(path)
 
 
 def save_run(run_dir, cfg: pipeline.PipelineConfig, params: dict) -> None:
@@ -105,6 +175,7 @@ def load_run(run_dir):
     path = run_dir / PARAMS_DIR
     if not path.exists():
         raise ValueError(f"{path}: not found (has the run finished? `msmar train --resume`)")
+    integrity.verify(path)
     try:
         with ocp.StandardCheckpointer() as ckpt:
             params = ckpt.restore(path, abstract_params(cfg))
@@ -115,35 +186,56 @@ def load_run(run_dir):
 
 
 def load_policy(run_dir, seed: int = 0, policy: str = "combined"):
-    """A jitted `policy(obs [..., OBS]) -> action [..., 3]` of one seed of a saved run:
-    "combined" (MSMAR: the recovery policy acts when the switch fires) or "pursuit".
+    """`policy(obs [..., OBS]) -> action [..., 3]` of one seed of a saved run: "combined"
+    (MSMAR: the recovery policy acts when the switch fires) or "pursuit".
     `obs` is the flat observation of an env with the run's max_obstacles; the switch uses
-    g recomputed from the observation's ego altitude and nearest obstacle distance."""
+    g recomputed from the observation's ego altitude and nearest obstacle distance.
+    Checked at the boundary: `seed` an int in [0, seeds), the observation's last axis of
+    length OBS (ValueError otherwise, also under jit), and, when called on concrete
+    arrays, every entry finite (a NaN observation is refused rather than answered with
+    a NaN action; inside a caller's jit that check cannot run)."""
     if policy not in pipeline.POLICIES:
         raise ValueError(f"policy={policy!r} must be one of {', '.join(pipeline.POLICIES)}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        raise ValueError(f"seed={seed!r} must be an integer")
     cfg, params = load_run(run_dir)
     if not 0 <= seed < cfg.seeds:
         raise ValueError(f"seed={seed} must be in [0, {cfg.seeds - 1}] for {run_dir}")
-    one = jax.tree.map(lambda a: a[seed], params)
-    p_actor, r_actor = cfg.pursuit.actor(), cfg.recovery.ddpg.actor()
+    one = jax.tree.map(lambda a: a[int(seed)], params)
     env = cfg.train_env()
+    size = env.observation_size
+    act = jax.jit(functools.partial(_policy_action, cfg, policy, env.config.max_obstacles,
+                                    env.params))  # fmt: skip
 
-    def g_from_obs(obs):
-        ego, obstacles, mask = envs.split_observation(obs, env.config.max_obstacles)
-        z = ego[..., 20] * 5500.0 + 6500.0
-        d = jnp.where(mask > 0, obstacles[..., 3] * env.params.d_safe, 1e9)
-        return envs.failure_margin(z, jnp.min(d, axis=-1), env.params)
+    def checked(obs):
+        if not hasattr(obs, "shape") or not hasattr(obs, "dtype"):
+            obs = np.asarray(obs, np.float32)
+        if obs.ndim < 1 or obs.shape[-1] != size:
+            raise ValueError(f"obs of shape {tuple(obs.shape)} must have a last axis of "
+                             f"{size} (the run's observation size)")  # fmt: skip
+        try:
+            concrete = np.asarray(obs)
+        except jax.errors.TracerArrayConversionError:  # under the caller's jit
+            concrete = None
+        if concrete is not None and not np.all(np.isfinite(concrete)):
+            raise ValueError("obs has non-finite entries (NaN or inf); no action for it")
+        return act(one, obs)
 
-    @jax.jit
-    def act(obs):
-        a_p = p_actor.apply(one["pursuit"], obs)
-        if policy == "pursuit":
-            return a_p
-        frozen = recovery.Frozen(one["pursuit"], one["disc"])
-        _, a_r, switch = recovery.combined_action(
-            p_actor, r_actor, cfg.disc, frozen, one["recovery"], obs, g_from_obs(obs),
-            cfg.epsilon,
-        )  # fmt: skip
-        return jnp.where(switch[..., None], a_r, a_p)
+    return checked
 
-    return act
+
+def _policy_action(cfg, policy: str, max_obstacles: int, env_params, one: dict, obs):
+    """The action of one seed's params {pursuit, disc, recovery} for observations."""
+    p_actor, r_actor = cfg.pursuit.actor(), cfg.recovery.ddpg.actor()
+    a_p = p_actor.apply(one["pursuit"], obs)
+    if policy == "pursuit":
+        return a_p
+    ego, obstacles, mask = envs.split_observation(obs, max_obstacles)
+    z = ego[..., 20] * 5500.0 + 6500.0
+    d = jnp.where(mask > 0, obstacles[..., 3] * env_params.d_safe, 1e9)
+    g = envs.failure_margin(z, jnp.min(d, axis=-1), env_params)
+    frozen = recovery.Frozen(one["pursuit"], one["disc"])
+    _, a_r, switch = recovery.combined_action(
+        p_actor, r_actor, cfg.disc, frozen, one["recovery"], obs, g, cfg.epsilon
+    )
+    return jnp.where(switch[..., None], a_r, a_p)

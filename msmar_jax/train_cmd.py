@@ -6,14 +6,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
 
 from msmar_jax.cli import int_in
 
 DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[1] / "experiments/configs/msmar.toml"
-MEMORY_FRACTION = 0.8  # refuse runs whose replay buffers alone exceed this share of RAM
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -71,25 +69,18 @@ def resolve_config(args):
     return config.load(path, args.profile, sets)
 
 
-def check_memory(cfg) -> None:
-    """Refuse a run whose replay buffers would not fit (DESIGN.md §6), saying how much."""
-    from msmar_jax import config, pipeline
+def check_memory(cfg, available: int | None = None) -> dict[str, int]:
+    """Every buffer of the run estimated before anything is allocated (msmar_jax.memory);
+    a run that would not fit is refused (DESIGN.md §6), saying how much it needs."""
+    from msmar_jax import memory
 
-    need = pipeline.recovery_replay_bytes(cfg)
-    try:
-        have = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError):
-        return
-    if need > MEMORY_FRACTION * have:
-        raise config.ConfigError(
-            f"the recovery replay of {cfg.seeds} seeds needs {need / 2**30:.1f} GiB, more "
-            f"than {MEMORY_FRACTION:.0%} of this machine's {have / 2**30:.1f} GiB; lower "
-            "seeds or recovery.ddpg.buffer_capacity"
-        )
+    need = memory.estimate(cfg)
+    memory.check(need, f"this run ({cfg.seeds} seeds)", available)
+    return need
 
 
 def run(args) -> int:
-    from msmar_jax import config, evaluate, pipeline, run_io, trainer
+    from msmar_jax import config, evaluate, memory, run_io, trainer
 
     out = args.out
     if args.resume:
@@ -104,11 +95,11 @@ def run(args) -> int:
                 )
     else:
         cfg = resolve_config(args)
-    check_memory(cfg)
+    need = check_memory(cfg)
     n_tasks = len(trainer.plan(cfg))
     print(
-        f"msmar train: {cfg.method}, {cfg.seeds} seeds, {n_tasks} tasks, recovery replay "
-        f"{pipeline.recovery_replay_bytes(cfg) / 2**30:.2f} GiB -> {out}",
+        f"msmar train: {cfg.method}, {cfg.seeds} seeds, {n_tasks} tasks, memory "
+        f"{memory.gib(need['peak'])} (largest stage) -> {out}",
         file=sys.stderr,
         flush=True,
     )

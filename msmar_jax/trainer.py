@@ -29,9 +29,10 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 import tqdm
 
-from msmar_jax import config, evaluate, pipeline, recovery, run_io
+from msmar_jax import config, evaluate, integrity, pipeline, recovery, run_io
 
 CHECKPOINTS = "checkpoints"
+DAMAGED = "checkpoints.damaged"  # where --resume moves the checkpoints it skips
 # PipelineConfig keys that decide stage 1, and those that decide stage 2 besides them
 # (the env of stage 2 included)
 STAGE1_KEYS = (
@@ -45,6 +46,14 @@ TIMING_KEYS = ("wall_s", "env_steps_per_s")  # the only run-dependent fields of 
 
 class TrainingFailure(RuntimeError):
     """A run-time failure (non-finite values, a damaged checkpoint): exit status 1."""
+
+
+def checkpoint_steps(ckpt_dir: pathlib.Path) -> list[int]:
+    """Steps N of every `checkpoints/N` entry, finished or not (orbax's own temporaries,
+    `N.orbax-checkpoint-tmp-*`, are not steps), newest first."""
+    if not ckpt_dir.is_dir():
+        return []
+    return sorted((int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit()), reverse=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,6 +266,7 @@ class Trainer:
         try:
             mngr.save(done, args=ocp.args.Composite(**items), force=True)
             mngr.wait_until_finished()
+            integrity.write_manifest(self.ckpt_dir / str(done))
         except Exception as exc:  # a full disk, permissions, ...
             raise TrainingFailure(
                 f"{self.ckpt_dir / str(done)}: cannot write the checkpoint "
@@ -453,13 +463,19 @@ class Trainer:
         shared = "pursuit" if any(k.split(".")[0] in STAGE2_KEYS for k in differ) else "disc"
         donor = Trainer(other, source, progress=False)
         step = donor.stage_step(shared)
-        mngr = donor._manager()
-        if step not in mngr.all_steps():
+        if step not in checkpoint_steps(donor.ckpt_dir):
             raise TrainingFailure(
                 f"{donor.ckpt_dir / str(step)}: no checkpoint at the end of stage "
                 f"{shared} (has that run finished it?)"
             )
-        state, donor_meta = donor.restore(mngr, step)
+        why = integrity.problem(donor.ckpt_dir / str(step))
+        if why is not None:
+            raise TrainingFailure(f"{donor.ckpt_dir / str(step)}: damaged checkpoint ({why})")
+        mngr = donor._manager()
+        try:
+            state, donor_meta = donor.restore(mngr, step)
+        finally:
+            mngr.close()
         meta = {
             "done": step, "rows": donor_meta["rows"][:step], "config": config.dumps(self.cfg),
             "reused": {"run": str(source), "through_stage": shared},
@@ -468,18 +484,57 @@ class Trainer:
             meta["discriminator"] = donor_meta.get("discriminator")
         return state, meta
 
+    def newest_intact(self) -> int | None:
+        """The newest checkpoint whose files match their content hashes. Newer ones that
+        are damaged, empty or unfinished are moved to checkpoints.damaged/ (kept, not
+        deleted), each named on stderr with the reason. None if there are no checkpoints;
+        TrainingFailure if there are some but none is intact (never a silent restart)."""
+        steps = checkpoint_steps(self.ckpt_dir)
+        skipped = []
+        for step in steps:
+            why = integrity.problem(self.ckpt_dir / str(step))
+            if why is None:
+                break
+            skipped.append((step, why))
+        else:
+            if steps:
+                listed = "; ".join(f"{self.ckpt_dir / str(s)}: {w}" for s, w in skipped)
+                raise TrainingFailure(f"no intact checkpoint to resume from ({listed})")
+            return None
+        for bad, why in skipped:
+            dest = self.run_dir / DAMAGED / f"{bad}-{time.strftime('%Y%m%d-%H%M%S')}"
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            (self.ckpt_dir / str(bad)).rename(dest)
+            print(
+                f"msmar: skipped {self.ckpt_dir / str(bad)} ({why}); moved it to {dest}",
+                file=sys.stderr,
+                flush=True,
+            )
+        if skipped:
+            print(f"msmar: resuming from {self.ckpt_dir / str(step)}", file=sys.stderr)
+        return step
+
     def run(self, resume: bool = False, from_run=None) -> dict:
         """Run every remaining task; returns the evaluation (also in evaluation.json).
         `from_run`: start after stage 2 with the pursuit policy and discriminator of that
-        run directory."""
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        mngr = self._manager()
-        latest = mngr.latest_step()
-        if latest is not None and not resume:
+        run directory. Holds the run directory's lock (one writer) while it runs."""
+        with run_io.RunLock(self.run_dir):
+            return self._run(resume, from_run)
+
+    def _run(self, resume: bool, from_run) -> dict:
+        if checkpoint_steps(self.ckpt_dir) and not resume:
             raise config.ConfigError(
                 f"{self.ckpt_dir}: holds checkpoints of an earlier run; pass --resume to "
                 "continue it, or choose another --out"
             )
+        latest = self.newest_intact() if resume else None
+        mngr = self._manager()
+        try:
+            return self._loop(mngr, latest, from_run)
+        finally:
+            mngr.close()
+
+    def _loop(self, mngr, latest: int | None, from_run) -> dict:
         if latest is not None:
             state, meta = self.restore(mngr, latest)
         elif from_run is not None:
