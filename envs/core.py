@@ -244,10 +244,34 @@ def advance(
     return gs, end.success, end.crash
 
 
+ACTION_SIZE = 3
+
+
+def check_action(action, batch_shape: tuple) -> None:
+    """Raise ValueError unless `action` has shape batch_shape + (3,). Shapes are static,
+    so this Python check also holds under jit and vmap (at trace time)."""
+    shape = tuple(jnp.shape(action))
+    want = tuple(batch_shape) + (ACTION_SIZE,)
+    if shape != want:
+        raise ValueError(
+            f"action has shape {shape}; expected {want} (the state's batch shape "
+            f"{tuple(batch_shape)} then the {ACTION_SIZE} pursuer controls in [-1, 1])"
+        )
+
+
 def step(
     cfg: EnvConfig, params: EnvParams, gs: GameState, action: jax.Array
 ) -> tuple[GameState, jax.Array, jax.Array, StepInfo]:
-    """One env step of dt seconds. Returns (next state, observation [OBS], reward, info)."""
+    """One env step of dt seconds. Returns (next state, observation [OBS], reward, info).
+
+    `action` [..., 3] (the state's batch shape, then 3) is clipped to [-1, 1]; another
+    shape raises ValueError. A non-finite action (any NaN or +-inf component) is ended
+    as a failure: the step runs with the zero action instead, and the transition is
+    terminated and counted as a crash (info.crash, so the reward includes the crash
+    penalty), with a finite observation and reward."""
+    check_action(action, gs.t.shape)
+    bad = ~jnp.all(jnp.isfinite(action), axis=-1)
+    action = jnp.where(bad[..., None], jnp.zeros_like(action), action)
     key, k_evader = prng.split(gs.key, 2)
     r_prev, _, _ = geometry(gs.pursuer, gs.evader)
     n_x, n_z, mu = action_to_control(
@@ -258,7 +282,7 @@ def step(
         cfg, params, gs.pursuer, gs.evader, _obstacles(cfg, gs), gs.t, gs.evader_index, k_evader
     )
     gs, success, crash = advance(cfg, params, gs.replace(key=key, evader_index=index), u_p, u_e)
-    info = outcome(cfg, params, gs, terminal=(success, crash))
+    info = outcome(cfg, params, gs, terminal=(success & ~bad, crash | bad))
     info = info.replace(truncated=(gs.t >= params.max_steps) & ~info.terminated)
     obs = observe(cfg, params, gs.pursuer, gs.evader, gs.obstacles)
     return gs, obs, pursuit_reward(params, gs, info, r_prev), info

@@ -123,6 +123,8 @@ DEFAULTS: dict[str, float] = {
     "success_bonus": 200.0,
     "crash_penalty": -250.0,
 }
+INT32_MAX = 2**31 - 1  # traced int fields and step counters are int32
+FLOAT32_MAX = 3.4028234663852886e38  # traced float fields are float32
 _INT_FIELDS = ("n_obstacles", "max_steps")
 _POSITIVE = (
     "dt", "speed_scale", "max_steps", "d_safe", "d_success", "h_alt", "sensing_range", "v_min",
@@ -166,21 +168,22 @@ def validate_config(cfg: EnvConfig) -> None:
     _check_choice("evader", cfg.evader, EVADERS)
     for key, lo in (("max_obstacles", 0), ("substeps", 1), ("evader_every", 1), ("evader_hold", 1)):
         value = getattr(cfg, key)
-        if not isinstance(value, int) or isinstance(value, bool) or value < lo:
-            raise ValueError(f"{key}={value!r} must be an integer >= {lo}")
+        if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= INT32_MAX:
+            raise ValueError(f"{key}={value!r} must be an integer in [{lo}, {INT32_MAX}]")
+
+
+def _as_float(value: numbers.Real) -> float:
+    """float(value), or +-inf for an integer too large for a float (10**400)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
 
 
 def validate_params(cfg: EnvConfig, values: dict[str, float]) -> None:
-    """Raise ValueError naming the parameter when a value is out of its allowed range."""
-    for key in _POSITIVE:
-        if not values[key] > 0:
-            raise ValueError(f"{key}={values[key]!r} must be > 0")
-    for lo, hi in _ORDERED:
-        if not values[lo] <= values[hi]:
-            raise ValueError(f"{lo}={values[lo]!r} must be <= {hi}={values[hi]!r}")
-    for key in _INT_FIELDS:
-        if float(values[key]) != int(values[key]):
-            raise ValueError(f"{key}={values[key]!r} must be an integer")
+    """Raise ValueError naming the parameter when a value is out of its allowed range:
+    int fields must be integers in their range (int32 at most), every other field a finite
+    float32."""
     limit = (
         min(cfg.max_obstacles, PAPER_SPHERES)
         if cfg.scenario == "spheres_paper"
@@ -188,11 +191,26 @@ def validate_params(cfg: EnvConfig, values: dict[str, float]) -> None:
     )
     if cfg.scenario == "pursuit":
         limit = 0
-    if not 0 <= values["n_obstacles"] <= limit:
-        raise ValueError(
-            f"n_obstacles={values['n_obstacles']!r} must be in [0, {limit}] for scenario "
-            f"{cfg.scenario!r} with max_obstacles={cfg.max_obstacles}"
-        )
+    int_ranges = {"n_obstacles": (0, limit), "max_steps": (1, INT32_MAX)}
+    for key, value in values.items():
+        x = _as_float(value)
+        if key in int_ranges:
+            lo, hi = int_ranges[key]
+            if not (math.isfinite(x) and x == math.floor(x) and lo <= value <= hi):
+                where = (
+                    f" for scenario {cfg.scenario!r} with max_obstacles={cfg.max_obstacles}"
+                    if key == "n_obstacles"
+                    else ""
+                )
+                raise ValueError(f"{key}={value!r} must be an integer in [{lo}, {hi}]{where}")
+        elif not abs(x) <= FLOAT32_MAX:  # NaN, +-inf, or inf once rounded to float32
+            raise ValueError(f"{key}={value!r} must be finite (|{key}| <= {FLOAT32_MAX:.4g})")
+    for key in _POSITIVE:
+        if not values[key] > 0:
+            raise ValueError(f"{key}={values[key]!r} must be > 0")
+    for lo, hi in _ORDERED:
+        if not values[lo] <= values[hi]:
+            raise ValueError(f"{lo}={values[lo]!r} must be <= {hi}={values[hi]!r}")
     z_lo, z_hi = PURSUER_START_Z
     if values["z_floor"] + values["h_alt"] > z_lo:
         raise ValueError(
