@@ -97,14 +97,15 @@ def run(args) -> int:
         cfg = resolve_config(args)
     need = check_memory(cfg)
     n_tasks = len(trainer.plan(cfg))
-    print(
-        f"msmar train: {cfg.method}, {cfg.seeds} seeds, {n_tasks} tasks, memory "
-        f"{memory.gib(need['peak'])} (largest stage) -> {out}",
-        file=sys.stderr,
-        flush=True,
-    )
-    t = trainer.Trainer(cfg, out, progress=not args.quiet)
-    result = t.run(resume=args.resume, from_run=args.from_run)
+    with run_io.RunLock(out):  # one writer per run directory, before any output
+        print(
+            f"msmar train: {cfg.method}, {cfg.seeds} seeds, {n_tasks} tasks, memory "
+            f"{memory.gib(need['peak'])} (largest stage) -> {out}",
+            file=sys.stderr,
+            flush=True,
+        )
+        t = trainer.Trainer(cfg, out, progress=not args.quiet)
+        result = t.run(resume=args.resume, from_run=args.from_run, lock=False)
     print(evaluate.format_table(result["methods"], result.get("msmar_minus_pursuit_only")))
     print(f"wrote {out / 'evaluation.json'}")
     return 0

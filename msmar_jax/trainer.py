@@ -514,10 +514,13 @@ class Trainer:
             print(f"msmar: resuming from {self.ckpt_dir / str(step)}", file=sys.stderr)
         return step
 
-    def run(self, resume: bool = False, from_run=None) -> dict:
+    def run(self, resume: bool = False, from_run=None, lock: bool = True) -> dict:
         """Run every remaining task; returns the evaluation (also in evaluation.json).
         `from_run`: start after stage 2 with the pursuit policy and discriminator of that
-        run directory. Holds the run directory's lock (one writer) while it runs."""
+        run directory. Holds the run directory's lock (one writer) while it runs;
+        `lock=False` when the caller holds it already."""
+        if not lock:
+            return self._run(resume, from_run)
         with run_io.RunLock(self.run_dir):
             return self._run(resume, from_run)
 

@@ -17,7 +17,7 @@ import jsonschema
 import numpy as np
 import pytest
 
-from msmar_jax import cli, config, pipeline, run_io, trainer
+from msmar_jax import cli, config, integrity, memory, pipeline, run_io, train_cmd, trainer
 
 TINY = """
 seeds = 2
@@ -58,8 +58,9 @@ batch_size = 16
 buffer_capacity = 512
 envs_per_seed = 4
 
-[profiles.nan]
-pursuit_hyper = { actor_lr = 1e30, critic_lr = 1e30 }
+[profiles.nan]  # lr 1 and a 12-layer critic: Q overflows float32 in the first updates
+pursuit_hyper = { actor_lr = 1.0, critic_lr = 1.0 }
+pursuit = { critic_hidden = [256, 256, 256, 256, 256, 256, 256, 256, 256, 256, 256, 256] }
 """
 TIMING = set(trainer.TIMING_KEYS)
 SCHEMA = {
@@ -229,17 +230,19 @@ def test_mismatched_and_damaged_checkpoints_name_the_file(work, finished, tmp_pa
     assert proc.returncode == 1, stderr
     assert "another config" in stderr and str(run / "checkpoints") in stderr
 
-    run2 = tmp_path / "damaged"
+    run2 = tmp_path / "damaged"  # every checkpoint damaged: an error, never a restart
     shutil.copytree(finished, run2)
     steps = _finalised_steps(run2 / "checkpoints")
-    for f in (run2 / "checkpoints" / str(steps[-1]) / "meta").rglob("*"):
-        if f.is_file():
-            f.write_bytes(b"\x00garbage")
-    proc = _train(work, run2, "--resume", config_file=False)
-    _, stderr = proc.communicate(timeout=600)
-    assert proc.returncode == 1, stderr
-    assert "damaged" in stderr and str(run2 / "checkpoints" / str(steps[-1])) in stderr
-    assert "Traceback" not in stderr
+    for step in steps:
+        for f in (run2 / "checkpoints" / str(step) / "meta").rglob("*"):
+            if f.is_file():
+                f.write_bytes(b"\x00garbage")
+    code, err = _cli(["train", "--resume", "--out", str(run2)])
+    assert code == 1, err
+    last = err.strip().splitlines()[-1]
+    assert "no intact checkpoint" in last
+    assert all(str(run2 / "checkpoints" / str(s)) in last for s in steps)
+    assert "Traceback" not in err and _finalised_steps(run2 / "checkpoints") == steps
 
 
 def test_a_second_train_into_a_run_dir_refuses(work, finished):
@@ -378,3 +381,206 @@ def test_from_with_another_discriminator_reuses_stage_1_only(work, finished, tmp
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     heads = [np.shape(leaf)[-1] for leaf in jax.tree.leaves(b["disc"])]
     assert heads[-1] == 2 and [np.shape(x)[-1] for x in jax.tree.leaves(a["disc"])][-1] == 3
+
+
+# ------------------------------------------------------------------ hardening (issue 14)
+
+
+def _flip(path: pathlib.Path, n: int = 16) -> None:
+    """Flip n bytes in the middle of a file (bit rot, a bad copy)."""
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    for i in range(min(n, len(data))):
+        data[mid + i - n // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _largest_file(directory: pathlib.Path) -> pathlib.Path:
+    return max((p for p in directory.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def test_flipped_bytes_in_a_checkpoint_fall_back_to_the_newest_intact(finished, tmp_path):
+    import shutil
+
+    run = tmp_path / "rot"
+    shutil.copytree(finished, run)
+    steps = _finalised_steps(run / "checkpoints")
+    _flip(_largest_file(run / "checkpoints" / str(steps[-1]) / "state"))
+    (run / "checkpoints" / str(steps[-1] + 5)).mkdir()  # an empty stray step directory
+    (run / "evaluation.json").unlink()
+    code, err = _cli(["train", "--resume", "--out", str(run)])
+    assert code == 0, err
+    ckpt = run / "checkpoints"
+    assert f"skipped {ckpt / str(steps[-1] + 5)} (empty directory)" in err
+    assert f"skipped {ckpt / str(steps[-1])} (state/" in err and "content hash" in err
+    assert f"resuming from {ckpt / str(steps[-2])}" in err
+    # the evaluation task was redone from the stage-3 end: the same result as before
+    assert (run / "evaluation.json").read_text() == (finished / "evaluation.json").read_text()
+    assert len(list((run / trainer.DAMAGED).iterdir())) == 2  # kept, not deleted
+    assert steps[-1] in _finalised_steps(ckpt)  # the redone step saved again, intact
+    assert integrity.problem(ckpt / str(steps[-1])) is None
+
+
+def test_flipped_bytes_in_params_are_an_error_naming_the_file(finished, tmp_path):
+    import shutil
+
+    run = tmp_path / "params_rot"
+    shutil.copytree(finished, run)
+    _flip(_largest_file(run / "params" / "d"))
+    code, err = _cli(["evaluate", str(run), "--episodes", "2"])
+    assert code == 1, err
+    assert f"{run / 'params'}: damaged" in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(integrity.DamagedFile, match="does not match its content hash"):
+        run_io.load_policy(run)
+
+
+def test_one_writer_per_run_directory(work, finished, tmp_path):
+    import shutil
+
+    run = tmp_path / "locked"
+    shutil.copytree(finished, run)
+    with run_io.RunLock(run):  # another writer holds it
+        code, err = _cli(["train", "--resume", "--out", str(run)])
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "in use by another writer" in err and f"pid {os.getpid()}" in err
+    # a lock file left by a dead process (its flock went with it) does not block
+    (run / run_io.LOCK_FILE).write_text("pid 999999999 on elsewhere: msmar train\n")
+    code, err = _cli(["train", "--resume", "--out", str(run)])
+    assert code == 0, err
+
+    fresh = tmp_path / "two_at_once"  # two `msmar train --out SAME` processes
+    first = _train(work, fresh)
+    deadline = time.time() + 120
+    while not (fresh / run_io.LOCK_FILE).exists() or not (fresh / run_io.LOCK_FILE).read_text():
+        assert first.poll() is None and time.time() < deadline, first.communicate()[1]
+        time.sleep(0.05)
+    second = subprocess.run(
+        [sys.executable, "-m", "msmar_jax", "train", str(work[0] / "tiny.toml"), "--out",
+         str(fresh)], env=work[1], capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    first.kill()
+    first.wait()
+    assert second.returncode == 2, second.stderr
+    assert f"pid {first.pid}" in second.stderr and "Traceback" not in second.stderr
+
+
+def _tiny(*sets: str):
+    return config.resolve(tomllib.loads(TINY), "tiny", None, sets)
+
+
+def test_memory_estimate_counts_the_allocated_runners():
+    cfg = _tiny()
+    for init, stage, ddpg_cfg in (
+        (pipeline.init_pursuit, memory.stage1_bytes, cfg.pursuit),
+        (pipeline.init_recovery, memory.stage3_bytes, cfg.recovery.ddpg),
+    ):
+        runner = init(cfg)  # real arrays
+        allocated = sum(np.asarray(x).nbytes for x in jax.tree.leaves(runner))
+        leaves = jax.tree.leaves(runner.buffer.items)
+        item = sum(np.asarray(x).nbytes for x in leaves) // (cfg.seeds * leaves[0].shape[1])
+        widths = sum(ddpg_cfg.actor_hidden) + sum(ddpg_cfg.critic_hidden)
+        update = cfg.seeds * ddpg_cfg.batch_size * (item + 16 * widths)
+        assert stage(cfg) == allocated + update
+    # the evaluation's rows: run_episodes' per-step rows are part of episode_bytes
+    env = cfg.eval_env()
+    keys = pipeline.evaluate.eval_keys(3)
+    rows = jax.eval_shape(
+        lambda k: pipeline.evaluate.run_episodes(
+            env, env.params, lambda o, g: (o[:, :3] * 0, g > 0), k, 7, return_rows=True
+        )[1],
+        keys,
+    )
+    assert memory.tree_bytes(rows) == 3 * 7 * (3 + 3 * 4)
+
+
+def test_memory_estimate_of_stage_2_bounds_what_xla_allocates():
+    cfg = _tiny()
+    captured, real_jit = {}, jax.jit
+
+    def lowering_jit(fn, **kw):
+        def call(*args):
+            captured["m"] = real_jit(fn, **kw).lower(*args).compile().memory_analysis()
+            raise StopIteration
+
+        return call
+
+    actor = pipeline.init_pursuit(cfg).learner.actor_params
+    import unittest.mock
+
+    with (
+        unittest.mock.patch.object(pipeline.jax, "jit", lowering_jit),
+        pytest.raises(StopIteration),
+    ):
+        pipeline.train_discriminator(cfg, actor)
+    m = captured["m"]
+    xla = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+    assert xla <= memory.stage2_bytes(cfg) <= 3 * xla
+
+
+@pytest.mark.parametrize(
+    "sets, part",
+    [
+        (["pursuit.buffer_capacity=200000000"], "pursuit"),
+        (["disc.rollout_envs=60000", "disc.rollout_steps=50000"], "disc"),
+    ],
+)
+def test_a_run_that_does_not_fit_is_refused_before_allocating(sets, part, tmp_path):
+    toml = tmp_path / "c.toml"
+    toml.write_text(TINY)
+    argv = ["train", str(toml), "--out", str(tmp_path / "run")]
+    code, err = _cli(argv + [a for s in sets for a in ("--set", s)])
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "needs" in err and "available" in err and f"({part}" in err
+    assert not (tmp_path / "run").exists()
+    # the default config at 60 seeds on a 24 GiB machine (the probe of issue 14)
+    cfg = config.load(trainer_default_config(), "full", ["seeds=60"])
+    with pytest.raises(ValueError, match="needs .* GiB"):
+        train_cmd.check_memory(cfg, available=24 * 2**30)
+    train_cmd.check_memory(config.load(trainer_default_config(), "full"), 24 * 2**30)
+
+
+def trainer_default_config():
+    return train_cmd.DEFAULT_CONFIG
+
+
+def test_evaluation_in_blocks_equals_one_call(finished, monkeypatch):
+    cfg, params = run_io.load_run(finished)
+    whole = pipeline.evaluate_policy(cfg, params, "combined", episodes=5)
+    monkeypatch.setattr(pipeline, "EVAL_BLOCK", 2)  # 3 blocks: 2 + 2 + 1 episodes
+    blocks = pipeline.evaluate_policy(cfg, params, "combined", episodes=5)
+    assert run_io.json_safe(blocks) == run_io.json_safe(whole)  # NaN (no success) as None
+
+
+def test_render_out_errors_are_one_line(finished, tmp_path):
+    readonly = tmp_path / "ro"
+    readonly.mkdir()
+    readonly.chmod(0o500)
+    for out, needle in ((tmp_path, "is a directory"), (readonly / "x.png", "not writable")):
+        code, err = _cli(["render", str(finished), "--episode", "0", "--out", str(out)])
+        if needle == "not writable" and os.access(readonly, os.W_OK):
+            continue  # running as a user who may write anywhere (root)
+        assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    code, err = _cli(["render", str(finished), "--out", str(blocker / "x.png")])
+    assert code == 2 and "cannot create its folder" in err and len(err.splitlines()) == 1
+
+
+def test_load_policy_checks_its_inputs_and_matches_the_trainer(finished):
+    for seed in (1.5, "0", True, 2, -1):
+        with pytest.raises(ValueError, match="seed"):
+            run_io.load_policy(finished, seed=seed)
+    act = run_io.load_policy(finished, seed=np.int64(1))
+    cfg, params = run_io.load_run(finished)
+    with pytest.raises(ValueError, match="last axis of 182"):
+        act(np.zeros((2, 181), np.float32))
+    with pytest.raises(ValueError, match="non-finite"):
+        act(np.full((182,), np.nan, np.float32))
+    # the same actions as the trainer's evaluation policy on real observations
+    env = cfg.eval_env()
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), 16))
+    one = jax.tree.map(lambda a: a[1], params)
+    expected, _ = pipeline.policy_fn(cfg, "combined", one, cfg.epsilon)(
+        state.obs, state.metrics["g"]
+    )
+    np.testing.assert_allclose(np.asarray(act(state.obs)), np.asarray(expected), atol=1e-6)
