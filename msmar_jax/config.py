@@ -6,12 +6,15 @@ range-checked by the dataclasses' `__post_init__`. Every error is a `ConfigError
 line naming the file (or `--set`), the dotted key and what is allowed.
 
 TOML has no null: a field that may be None (an optional encoder) is written "none".
+Floats must be finite; tables and lists may nest at most MAX_DEPTH deep; every profile of
+a file is validated when the file is loaded, whichever is selected.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import pathlib
 import tomllib
 import types
@@ -19,14 +22,41 @@ import typing
 
 import tomli_w
 
+from msmar_jax.checks import show
 from msmar_jax.pipeline import PipelineConfig
 
 PROFILES_KEY = "profiles"
 NONE = "none"
+MAX_DEPTH = 16  # nested tables and lists (the schema needs 5: profiles.P.recovery.ddpg.x)
 
 
 class ConfigError(ValueError):
     """A bad config file, profile, key or value (the CLI exits 2 with this message)."""
+
+
+def _name(key: str) -> str:
+    """A key or name as it may appear in a one-line message (escaped, shortened)."""
+    return show(key)[1:-1]
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _check_depth(value, source: str) -> None:
+    """ConfigError if tables / lists nest deeper than MAX_DEPTH (checked without
+    recursion, before anything recurses into `value`)."""
+    stack = [(value, ())]
+    while stack:
+        node, path = stack.pop()
+        if isinstance(node, dict | list | tuple):
+            if len(path) >= MAX_DEPTH:
+                key = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in path)
+                raise ConfigError(
+                    f"{source}: {_name(key.lstrip('.'))} nests deeper than {MAX_DEPTH}"
+                )
+            items = node.items() if isinstance(node, dict) else enumerate(node)
+            stack.extend((v, (*path, k)) for k, v in items)
 
 
 def _suggest(word: str, allowed) -> str:
@@ -43,7 +73,7 @@ def _coerce(tp, value, key: str, source: str, default=None):
     table starts from `default` (the parent's default instance of that field)."""
 
     def bad(what: str):
-        return ConfigError(f"{source}: {key}={value!r} must be {what}")
+        return ConfigError(f"{source}: {key}={show(value)} must be {what}")
 
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
@@ -72,7 +102,13 @@ def _coerce(tp, value, key: str, source: str, default=None):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise bad("a number")
-        return float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise bad("a finite number") from None
+        if not math.isfinite(value):
+            raise bad("a finite number")
+        return value
     if tp is str:
         if not isinstance(value, str):
             raise bad("a string")
@@ -89,7 +125,7 @@ def from_dict(cls, data: dict, source: str, prefix: str = "", base=None):
     for k in data:
         if k not in names:
             raise ConfigError(
-                f"{source}: unknown key {prefix + k!r}{_suggest(k, names)} "
+                f"{source}: unknown key {show(prefix + k)}{_suggest(k, names)} "
                 f"(allowed in this table: {', '.join(names)})"
             )
     base = cls() if base is None else base
@@ -136,12 +172,18 @@ def parse_set(text: str) -> tuple[list[str], object]:
     [1, 2], "text"); anything that is not one is taken as a bare string."""
     key, sep, raw = text.partition("=")
     parts = key.strip().split(".")
+    where = f"--set {show(text)}"
     if not sep or not all(p.strip() and p.strip().replace("_", "").isalnum() for p in parts):
-        raise ConfigError(f"--set {text!r}: expected KEY=VALUE with KEY like recovery.cost")
+        raise ConfigError(f"{where}: expected KEY=VALUE with KEY like recovery.cost")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
+    except RecursionError:
+        raise ConfigError(f"{where}: the value nests deeper than {MAX_DEPTH}") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise ConfigError(f"{where}: not a valid value ({_one_line(exc)})") from None
+    _check_depth(value, where)
     return [p.strip() for p in parts], value
 
 
@@ -151,7 +193,7 @@ def _apply_set(tree: dict, parts: list[str], value, text: str) -> dict:
     for p in parts[:-1]:
         child = node.get(p, {})
         if not isinstance(child, dict):
-            raise ConfigError(f"--set {text!r}: {p!r} is a value, not a table")
+            raise ConfigError(f"--set {show(text)}: {show(p)} is a value, not a table")
         node[p] = dict(child)
         node = node[p]
     node[parts[-1]] = value
@@ -159,32 +201,58 @@ def _apply_set(tree: dict, parts: list[str], value, text: str) -> dict:
 
 
 def read_toml(path) -> dict:
+    """A TOML file's table; any failure to read or parse it is a one-line ConfigError
+    naming the file."""
     path = pathlib.Path(path)
     try:
         with path.open("rb") as f:
-            return tomllib.load(f)
+            data = tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+        raise ConfigError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); TOML is UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        raise ConfigError(f"{path}: not valid TOML ({_one_line(exc)})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid TOML (nested deeper than {MAX_DEPTH})") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise ConfigError(f"{path}: not valid TOML ({_one_line(exc)})") from None
+    return data
+
+
+def _profiles(data: dict, source: str) -> dict:
+    table = data.get(PROFILES_KEY, {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: {PROFILES_KEY}={show(table)} must be a table of tables")
+    for name, over in table.items():
+        if not isinstance(over, dict):
+            raise ConfigError(
+                f"{source}: {PROFILES_KEY}.{_name(name)}={show(over)} must be a table"
+            )
+    return table
 
 
 def profiles(path) -> list[str]:
-    return sorted(read_toml(path).get(PROFILES_KEY, {}))
+    return sorted(_profiles(read_toml(path), str(path)))
 
 
 def resolve(data: dict, source: str, profile: str | None = None, sets=()) -> PipelineConfig:
-    """PipelineConfig from a TOML table, a profile of it and --set overrides."""
+    """PipelineConfig from a TOML table, a profile of it and --set overrides. Every
+    profile of the table must resolve, not only the one selected."""
+    _check_depth(data, source)
     data = dict(data)
-    table = data.pop(PROFILES_KEY, {})
+    table = _profiles(data, source)
+    data.pop(PROFILES_KEY, None)
+    for name in table:
+        from_dict(PipelineConfig, _merge(data, table[name]), f"{source} [profiles.{_name(name)}]")
     if profile is not None:
         if profile not in table:
             names = sorted(table)
             raise ConfigError(
-                f"{source}: no profile {profile!r}{_suggest(profile, names)} "
-                f"(profiles: {', '.join(names) or 'none'})"
+                f"{source}: no profile {show(profile)}{_suggest(profile, names)} "
+                f"(profiles: {', '.join(map(_name, names)) or 'none'})"
             )
         data = _merge(data, table[profile])
     for text in sets:

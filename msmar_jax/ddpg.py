@@ -21,7 +21,11 @@ Metrics = dict[str, jax.Array]
 
 @dataclasses.dataclass(frozen=True)
 class DDPGConfig:
-    """Static DDPG settings. Defaults suit 2 CPU cores (small nets, batch 128)."""
+    """Static DDPG settings. Defaults suit 2 CPU cores (small nets, batch 128).
+
+    Bounds (`checks`): 1..16 hidden layers of 1..8192 units, batch_size <= 65_536,
+    batch_size <= buffer_capacity <= 2**30, envs_per_seed <= 65_536, updates_per_step
+    <= 1024, max_obstacles <= 256, max_grad_norm in (0, 1e6]."""
 
     actor_hidden: tuple[int, ...] = (128, 128)
     critic_hidden: tuple[int, ...] = (128, 128)
@@ -34,11 +38,13 @@ class DDPGConfig:
     max_obstacles: int = 16
 
     def __post_init__(self):
-        checks.at_least(self, 1, "actor_hidden", "critic_hidden", "batch_size", "envs_per_seed")
-        checks.at_least(self, 1, "updates_per_step")
-        checks.at_least(self, self.batch_size, "buffer_capacity")
-        checks.at_least(self, 0, "max_obstacles")
-        checks.in_range(self, "max_grad_norm", 0.0, float("inf"), lo_open=True)
+        checks.int_in(self, 1, checks.WIDTH, "actor_hidden", "critic_hidden")
+        checks.int_in(self, 1, checks.BATCH, "batch_size")
+        checks.int_in(self, 1, checks.ENVS, "envs_per_seed")
+        checks.int_in(self, 1, checks.UPDATES, "updates_per_step")
+        checks.int_in(self, self.batch_size, checks.BUFFER, "buffer_capacity")
+        checks.int_in(self, 0, checks.OBSTACLES, "max_obstacles")
+        checks.in_range(self, "max_grad_norm", 0.0, 1e6, lo_open=True)
         checks.one_of(self, "encoder", (None, *ENCODER_KINDS))
 
     def actor(self, action_size: int = 3) -> Actor:
@@ -51,7 +57,7 @@ class DDPGConfig:
 @dataclasses.dataclass(frozen=True)
 class HyperConfig:
     """The config-file form of `Hyper` (plain floats, range-checked); `.make()` gives the
-    traced pytree."""
+    traced pytree. Learning rates are in (0, 1]."""
 
     actor_lr: float = 3e-4
     critic_lr: float = 1e-3
@@ -62,7 +68,7 @@ class HyperConfig:
 
     def __post_init__(self):
         for name in ("actor_lr", "critic_lr"):
-            checks.in_range(self, name, 0.0, float("inf"), lo_open=True)
+            checks.in_range(self, name, 0.0, checks.LR, lo_open=True)
         checks.in_range(self, "tau", 0.0, 1.0, lo_open=True)
         checks.in_range(self, "noise_std", 0.0, 10.0)
         checks.in_range(self, "gamma", 0.0, 1.0, hi_open=True)

@@ -29,7 +29,11 @@ TARGETS = ("window", "td")
 @dataclasses.dataclass(frozen=True)
 class DiscriminatorConfig:
     """Static discriminator settings: heads n, widths, the encoder (None: an MLP over the
-    whole flat observation), the loss, and the rollout / fitting budget per run."""
+    whole flat observation), the loss, and the rollout / fitting budget per run.
+
+    Bounds (`checks`): n_heads <= 1024, 1..16 hidden layers of 1..8192 units,
+    rollout_envs <= 65_536, rollout_steps <= 100_000, batch_size <= 65_536, fit_steps and
+    td_refresh <= 10_000_000, max_obstacles <= 256, lr in (0, 1]."""
 
     n_heads: int = 5
     hidden: tuple[int, ...] = (128, 128)
@@ -48,16 +52,19 @@ class DiscriminatorConfig:
     td_refresh: int = 50  # td: SGD steps between recomputing targets with the target net
 
     def __post_init__(self):
-        checks.at_least(self, 1, "n_heads", "hidden", "rollout_envs", "rollout_steps")
-        checks.at_least(self, 1, "batch_size", "fit_steps")
-        checks.at_least(self, 0, "max_obstacles")
+        checks.int_in(self, 1, checks.HORIZON, "n_heads")
+        checks.int_in(self, 1, checks.WIDTH, "hidden")
+        checks.int_in(self, 1, checks.ENVS, "rollout_envs")
+        checks.int_in(self, 1, checks.STEPS, "rollout_steps")
+        checks.int_in(self, 1, checks.BATCH, "batch_size")
+        checks.int_in(self, 1, checks.FIT_STEPS, "fit_steps", "td_refresh")
+        checks.int_in(self, 0, checks.OBSTACLES, "max_obstacles")
         checks.in_range(self, "rollout_noise", 0.0, 10.0)
-        checks.in_range(self, "lr", 0.0, float("inf"), lo_open=True)
+        checks.in_range(self, "lr", 0.0, checks.LR, lo_open=True)
         checks.one_of(self, "loss", LOSSES)
         checks.one_of(self, "target", TARGETS)
         checks.in_range(self, "gamma_s", 0.0, 1.0, hi_open=True)
         checks.in_range(self, "td_tau", 0.0, 1.0, lo_open=True)
-        checks.at_least(self, 1, "td_refresh")
         if self.target == "td" and self.loss != "mse":
             raise ValueError("loss must be 'mse' with target='td' (a value regression)")
         checks.one_of(self, "encoder", (None, *ENCODER_KINDS))

@@ -41,7 +41,11 @@ class PipelineConfig:
     stored state (`recovery.bc_weight`; 0 is the spec's DDPG loss). The shield needs the
     game state, so it is queried in training only; the learned actor acts alone at test
     time. Both scripted pursuers are also the references the learned policies are
-    compared with."""
+    compared with.
+
+    Bounds (`checks`): seeds <= 4096; chunk_steps <= 100_000; the chunk counts and
+    checkpoint_every <= 100_000; eval_episodes <= 65_536; demo_horizon <= 1024; levels
+    and eval_pursuit_evaders hold at most 64 entries."""
 
     method: str = "msmar"
     seeds: int = 8
@@ -71,21 +75,25 @@ class PipelineConfig:
         checks.one_of(self, "method", METHODS)
         checks.one_of(self, "pursuit_demo", PURSUIT_DEMOS)
         checks.one_of(self, "recovery_demo", RECOVERY_DEMOS)
-        checks.at_least(self, 1, "seeds", "chunk_steps", "checkpoint_every", "eval_episodes")
-        checks.at_least(self, 1, "pursuit_warmup_chunks", "recovery_warmup_chunks", "demo_horizon")
-        checks.at_least(self, 0, "pursuit_chunks", "recovery_chunks_per_level")
+        checks.int_in(self, 1, checks.SEEDS, "seeds")
+        checks.int_in(self, 1, checks.STEPS, "chunk_steps")
+        checks.int_in(self, 1, checks.CHUNKS, "checkpoint_every")
+        checks.int_in(self, 1, checks.CHUNKS, "pursuit_warmup_chunks", "recovery_warmup_chunks")
+        checks.int_in(self, 0, checks.CHUNKS, "pursuit_chunks", "recovery_chunks_per_level")
+        checks.int_in(self, 1, checks.ENVS, "eval_episodes")
+        checks.int_in(self, 1, checks.HORIZON, "demo_horizon")
         checks.one_of(self, "pursuit_evader", envs.EVADERS)
         checks.one_of(self, "eval_evader", envs.EVADERS)
         checks.one_of(self, "eval_scenario", envs.SCENARIOS)
         checks.one_of(self, "train_scenario", tuple(s for s in envs.SCENARIOS if s != "pursuit"))
+        if len(self.eval_pursuit_evaders) > checks.LISTS:
+            raise ValueError(f"eval_pursuit_evaders must have at most {checks.LISTS} entries")
         for e in self.eval_pursuit_evaders:
             if e not in envs.EVADERS:
-                raise ValueError(f"eval_pursuit_evaders: {e!r} must be one of {envs.EVADERS}")
-        bad = [lv for lv in self.levels if not 0 <= lv < len(envs.CURRICULUM)]
-        if bad or not self.levels:
-            raise ValueError(
-                f"levels={self.levels!r}: each must be in [0, {len(envs.CURRICULUM) - 1}]"
-            )
+                raise ValueError(
+                    f"eval_pursuit_evaders: {checks.show(e)} must be one of {envs.EVADERS}"
+                )
+        checks.int_in(self, 0, len(envs.CURRICULUM) - 1, "levels", max_len=checks.LISTS)
         if self.pursuit.max_obstacles != 0 or self.pursuit.encoder is not None:
             raise ValueError("pursuit.max_obstacles must be 0 and pursuit.encoder none "
                              "(the pursuit policy sees the ego features only)")  # fmt: skip
