@@ -75,6 +75,12 @@ class PursuitEnv(brax_base.Env):
     def step(
         self, state: brax_base.State, action: jax.Array, params: EnvParams | None = None
     ) -> brax_base.State:
+        """One step with `action` [..., 3] (the state's batch shape, then 3; clipped to
+        [-1, 1]; another shape raises ValueError). A non-finite action is ended as a
+        failure: done = 1, metrics["crash"] = 1, the crash penalty in the reward, a finite
+        observation (see :func:`envs.core.step`).
+        Every metrics key of `state` is kept (the env's own ones updated), so metrics a
+        wrapper adds, like brax's `EvalWrapper`'s "reward", survive a `lax.scan`."""
         params = self.params if params is None else params
         gs, obs, reward, info = core.step(self.config, params, state.pipeline_state, action)
         done = (info.terminated | info.truncated).astype(jnp.float32)
@@ -83,7 +89,7 @@ class PursuitEnv(brax_base.Env):
             obs=obs,
             reward=reward,
             done=done,
-            metrics=_metrics(info),
+            metrics={**state.metrics, **_metrics(info)},  # keys that wrappers add survive
             info={**state.info, **_info(info)},
         )
 
@@ -98,9 +104,10 @@ def _restart_done(
 ) -> brax_base.State:
     """`stepped` with each done env's game state, observation and metrics replaced by a
     fresh start drawn from a key split off that env's own key. Works for any batch shape
-    [...] (that of `stepped.done`). Metrics describe the state to continue from (so
-    `metrics["g"]` is always g of the current state, as learners need); reward, done and
-    info (terminated / truncated) stay those of the transition."""
+    [...] (that of `stepped.done`). The env's metrics describe the state to continue from
+    (so `metrics["g"]` is always g of the current state, as learners need); reward, done,
+    info (terminated / truncated) and any metrics a wrapper added stay those of the
+    transition."""
     done = stepped.done > 0
     game_keys = stepped.pipeline_state.key
     flat = jnp.reshape(game_keys, (-1,) + game_keys.shape[done.ndim :])
@@ -111,7 +118,10 @@ def _restart_done(
             lambda a, b: _where_done(done, a, b), fresh.pipeline_state, stepped.pipeline_state
         ),
         obs=_where_done(done, fresh.obs, stepped.obs),
-        metrics=jax.tree.map(lambda a, b: _where_done(done, a, b), fresh.metrics, stepped.metrics),
+        metrics={
+            **stepped.metrics,
+            **{k: _where_done(done, a, stepped.metrics[k]) for k, a in fresh.metrics.items()},
+        },
     )
 
 
