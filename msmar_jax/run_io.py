@@ -176,13 +176,35 @@ def load_run(run_dir):
     if not path.exists():
         raise ValueError(f"{path}: not found (has the run finished? `msmar train --resume`)")
     integrity.verify(path)
+    target = abstract_params(cfg)
     try:
         with ocp.StandardCheckpointer() as ckpt:
-            params = ckpt.restore(path, abstract_params(cfg))
+            saved = ckpt.metadata(path)
+            mismatch = _first_mismatch(getattr(saved, "item_metadata", saved), target)
+            if mismatch is None:
+                params = ckpt.restore(path, target)
     except Exception as exc:  # orbax raises many types for damaged or mismatched files
         raise ValueError(f"{path}: checkpoint does not match {run_dir / CONFIG_FILE} "
                          f"or is damaged ({type(exc).__name__})") from exc  # fmt: skip
+    if mismatch is not None:  # found before orbax reads (and fails on) any array
+        raise ValueError(f"{path}: checkpoint does not match {run_dir / CONFIG_FILE} "
+                         f"({mismatch})")  # fmt: skip
     return cfg, params
+
+
+def _first_mismatch(saved, target) -> str | None:
+    """The first leaf path whose saved shape or dtype differs from the target's."""
+    have = {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_flatten_with_path(saved)[0]}
+    for p, want in jax.tree_util.tree_flatten_with_path(target)[0]:
+        name = jax.tree_util.keystr(p)
+        got = have.get(name)
+        if got is None:
+            return f"{name} is missing"
+        if tuple(got.shape) != tuple(want.shape) or np.dtype(got.dtype) != np.dtype(want.dtype):
+            return (
+                f"{name} is {got.dtype}{list(got.shape)}, expected {want.dtype}{list(want.shape)}"
+            )
+    return None
 
 
 def load_policy(run_dir, seed: int = 0, policy: str = "combined"):

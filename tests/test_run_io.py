@@ -71,8 +71,37 @@ def test_mismatched_checkpoint_names_the_params(saved, tmp_path):
     assert "n_heads = 3" in text
     (other / "config.toml").write_text(text.replace("n_heads = 3", "n_heads = 7"))
     (other / "params").symlink_to(run_dir / "params")
-    with pytest.raises(ValueError, match="params"):
+    with pytest.raises(ValueError, match=r"params: .*\['disc'\].*float32\[2, 3\], expected float32\[2, 7\]"):
         run_io.load_run(other)
+
+
+def test_content_hashes_find_every_kind_of_damage(tmp_path):
+    from msmar_jax import integrity
+
+    d = tmp_path / "ckpt"
+    (d / "sub").mkdir(parents=True)
+    (d / "a").write_bytes(b"alpha")
+    (d / "sub" / "b").write_bytes(b"beta")
+    assert integrity.problem(d).startswith("no sha256.json")
+    integrity.write_manifest(d)
+    assert integrity.problem(d) is None
+    expected = __import__("hashlib").sha256(b"beta").hexdigest()
+    assert integrity.digest(d) == {"a": integrity.digest(d)["a"], "sub/b": expected}
+    (d / "sub" / "b").write_bytes(b"betA")
+    assert integrity.problem(d) == "sub/b does not match its content hash"
+    (d / "sub" / "b").write_bytes(b"beta")
+    (d / "c").write_bytes(b"")
+    assert integrity.problem(d) == "c is not in sha256.json"
+    (d / "c").unlink()
+    (d / "a").unlink()
+    assert integrity.problem(d) == "a is missing"
+    (d / "sha256.json").write_text("{not json")
+    assert integrity.problem(d) == "sha256.json is unreadable"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert integrity.problem(empty) == "empty directory"
+    with pytest.raises(integrity.DamagedFile, match="empty: damaged or incomplete"):
+        integrity.verify(empty)
 
 
 @pytest.mark.parametrize("bc_weight", [0.0, 0.4])
