@@ -10,15 +10,16 @@ import json
 from msmar_jax.cli import add_run_options, int_in
 
 BLOCKS = {"test": 0, "validation": 2}
+MAX_EPISODES = 10_000_000  # evaluated in blocks (pipeline.EVAL_BLOCK), with a progress bar
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_run_options(parser)
     parser.add_argument(
         "--episodes",
-        type=int_in(1),
+        type=int_in(1, MAX_EPISODES + 1),
         default=None,
-        help="episodes per seed (default the run's eval_episodes)",
+        help=f"episodes per seed, at most {MAX_EPISODES:,} (default the run's eval_episodes)",
     )
     parser.add_argument(
         "--policy",
@@ -45,7 +46,9 @@ def run(args) -> int:
         raise ValueError(f"--epsilon={args.epsilon} must be in [-1, 1]")
     cfg, params = run_io.load_run(args.run_dir)
     episodes = args.episodes or cfg.eval_episodes
+    # one block's rows and states, plus every episode's key and results, and the params
     need = memory.evaluation_bytes(cfg, episodes) + memory.tree_bytes(params)
+    need += episodes * (8 + cfg.seeds * memory.EPISODE_RESULT_BYTES)
     memory.check({"evaluate": need, "peak": need}, f"evaluating {episodes} episodes")
     per_seed = pipeline.evaluate_policy(
         cfg,

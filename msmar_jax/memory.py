@@ -22,6 +22,7 @@ from msmar_jax import pipeline
 
 FRACTION = 0.8  # of the available memory that a run may plan to use
 F32 = 4
+EPISODE_RESULT_BYTES = 3 + 4 * F32  # evaluate.Episodes of one episode on the host
 
 
 def tree_bytes(tree) -> int:
