@@ -71,7 +71,8 @@ def test_mismatched_checkpoint_names_the_params(saved, tmp_path):
     assert "n_heads = 3" in text
     (other / "config.toml").write_text(text.replace("n_heads = 3", "n_heads = 7"))
     (other / "params").symlink_to(run_dir / "params")
-    with pytest.raises(ValueError, match=r"params: .*\['disc'\].*float32\[2, 3\], expected float32\[2, 7\]"):
+    shapes = r"params: .*\['disc'\].*float32\[2, 3\], expected float32\[2, 7\]"
+    with pytest.raises(ValueError, match=shapes):
         run_io.load_run(other)
 
 
