@@ -80,13 +80,14 @@ def update_flops_per_s(seeds: int, repeats: int = 20) -> dict:
     return {"seeds": seeds, "flops_per_update_call": flops, "seconds": best, "flop_s": flops / best}
 
 
-def worker(stage: str, seeds: int, chunks: int) -> dict:
-    """Train `chunks` chunks of `stage` for `seeds` vmapped seeds; return the record."""
+def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
+    """Train `chunks` chunks of `stage` for `seeds` seeds, mapped over them as
+    `pipeline.over_runs(..., axis)` ("vmap" or "map"); return the record."""
     jax = _quiet_imports()
     import jax.numpy as jnp
 
     import envs
-    from msmar_jax import ddpg, discriminator, pursuit, recovery
+    from msmar_jax import ddpg, discriminator, pipeline, pursuit, recovery
 
     steps = 100
     if stage == "pursuit":
@@ -96,12 +97,11 @@ def worker(stage: str, seeds: int, chunks: int) -> dict:
             jax.random.split(jax.random.PRNGKey(0), seeds)
         )
         chunk = pursuit.make_chunk(env, cfg, steps, learn=True)
-        fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)))
+        fn = jax.jit(pipeline.over_runs(chunk, (0, 0, None), axis))
         args = (ddpg.Hyper.make().stack(seeds), env.params)
         per_step_updates, n_envs = cfg.updates_per_step, cfg.envs_per_seed
     else:
         from envs import reference
-        from msmar_jax import pipeline
 
         defaults = pipeline.PipelineConfig()  # the default stage 3, behaviour cloning included
         env = envs.make("mixed", evader="flee")
@@ -115,7 +115,7 @@ def worker(stage: str, seeds: int, chunks: int) -> dict:
         )
         shield = reference.shield_policy(defaults.demo_horizon)
         chunk = recovery.make_recovery_chunk(env, rc, dc, pc, steps, True, None, shield)
-        fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, 0, None)))
+        fn = jax.jit(pipeline.over_runs(chunk, (0, 0, 0, None), axis))
         args = (frozen, ddpg.Hyper.make(gamma=0.95).stack(seeds), env.params)
         per_step_updates, n_envs = rc.ddpg.updates_per_step, rc.ddpg.envs_per_seed
     t = time.perf_counter()
@@ -134,6 +134,7 @@ def worker(stage: str, seeds: int, chunks: int) -> dict:
     return {
         "stage": stage,
         "seeds": seeds,
+        "axis": axis,
         "env_steps_per_s": env_steps / wall,
         "updates_per_s": updates / wall,
         "compile_s": compile_s,
@@ -141,14 +142,17 @@ def worker(stage: str, seeds: int, chunks: int) -> dict:
     }
 
 
-def run_cell(stage: str, seeds: int, chunks: int) -> dict:
-    cmd = [sys.executable, "-m", "msmar_jax.bench_train", stage, str(seeds), str(chunks)]
+def run_cell(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
+    cmd = [sys.executable, "-m", "msmar_jax.bench_train", stage, str(seeds), str(chunks), axis]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ.copy())
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def bench_train(seed_counts=(1, 16), chunks: int = 3) -> dict:
-    results = [run_cell(s, n, chunks) for s in STAGES for n in seed_counts]
+    """Each stage at 1 seed and at 16 seeds vmapped, and at 16 seeds with runs_axis "map"
+    (one after another in the compiled call: the default, width-independent)."""
+    cells = [(n, "vmap") for n in seed_counts] + [(max(seed_counts), "map")]
+    results = [run_cell(s, n, chunks, axis) for s in STAGES for n, axis in cells]
     machine = f"{platform.machine()} {os.cpu_count()} cores"
     return {
         "machine": machine,
@@ -160,11 +164,12 @@ def bench_train(seed_counts=(1, 16), chunks: int = 3) -> dict:
 
 def print_table(report: dict) -> None:
     print(f"machine: {report['machine']}")
-    print(f"{'stage':>9} {'seeds':>5} {'env steps/s':>12} {'updates/s':>10} "
+    print(f"{'stage':>9} {'seeds':>5} {'axis':>5} {'env steps/s':>12} {'updates/s':>10} "
           f"{'compile s':>9} {'peak MB':>8}")  # fmt: skip
     for r in report["results"]:
         print(
-            f"{r['stage']:>9} {r['seeds']:>5} {r['env_steps_per_s']:>12.0f} "
+            f"{r['stage']:>9} {r['seeds']:>5} {r.get('axis', 'vmap'):>5} "
+            f"{r['env_steps_per_s']:>12.0f} "
             f"{r['updates_per_s']:>10.0f} {r['compile_s']:>9.1f} {r['peak_rss_mb']:>8.0f}"
         )
     mm = report["matmul_flop_s"]
@@ -172,13 +177,15 @@ def print_table(report: dict) -> None:
     for u in report["update_flop_s"]:
         print(f"DDPG update, {u['seeds']} seeds: {u['flop_s'] / 1e9:.2f} GFLOP/s "
               f"({100 * u['flop_s'] / mm:.1f}% of matmul)")  # fmt: skip
-    by = {(r["stage"], r["seeds"]): r for r in report["results"]}
+    by = {(r["stage"], r["seeds"], r.get("axis", "vmap")): r for r in report["results"]}
     for stage in STAGES:
-        if (stage, 1) in by and (stage, 16) in by:
-            ratio = by[(stage, 16)]["env_steps_per_s"] / by[(stage, 1)]["env_steps_per_s"]
-            print(f"{stage}: 16 vmapped seeds give {ratio:.1f}x the env steps/s of one seed")
+        one = by.get((stage, 1, "vmap"))
+        for axis in ("vmap", "map"):
+            if one and (stage, 16, axis) in by:
+                ratio = by[(stage, 16, axis)]["env_steps_per_s"] / one["env_steps_per_s"]
+                print(f"{stage}: 16 seeds ({axis}) give {ratio:.1f}x the env steps/s of one")
 
 
 if __name__ == "__main__":
     stage, seeds, chunks = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-    print(json.dumps(worker(stage, seeds, chunks)))
+    print(json.dumps(worker(stage, seeds, chunks, *sys.argv[4:5])))

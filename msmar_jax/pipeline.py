@@ -1,6 +1,7 @@
 """The three training stages and the evaluation, for many seeds at once (DESIGN.md §3.5).
 
-Each stage is built from jitted chunks `jax.vmap`ped over seeds (`pursuit_chunk_fn`,
+Each stage is built from jitted chunks mapped over seeds (`over_runs`: `jax.lax.map`
+by default, `jax.vmap` with `runs_axis = "vmap"`) (`pursuit_chunk_fn`,
 `recovery_chunk_fn`) and one jitted stage-2 call; `msmar_jax.trainer` runs them with
 checkpoints, logs and progress between chunks. Curriculum levels are traced env params,
 so moving between levels does not recompile. Stages 1 and 2 are shared by every method
@@ -23,6 +24,7 @@ from msmar_jax import checks, ddpg, discriminator, evaluate, pursuit, recovery, 
 
 METHODS = ("msmar",)  # the baselines of DESIGN.md §3.6 are not implemented yet
 PURSUIT_DEMOS = ("lead", "random")
+RUNS_AXES = ("map", "vmap")
 RECOVERY_DEMOS = ("shield", "random")
 
 
@@ -49,6 +51,11 @@ class PipelineConfig:
 
     method: str = "msmar"
     seeds: int = 8
+    # How the seeds share a compiled call: "map" runs them one after another inside it
+    # (lax.map), so a seed's numbers are bitwise those it gets alone, whatever the number
+    # of seeds; "vmap" vectorises across seeds (faster where batching pays: a GPU, many
+    # cores), but XLA's CPU reductions then depend on the number of seeds (DESIGN.md §6).
+    runs_axis: str = "map"
     chunk_steps: int = 250
     checkpoint_every: int = 10  # chunks between checkpoints (stage ends always save)
     pursuit_evader: str = "flee"
@@ -73,6 +80,7 @@ class PipelineConfig:
 
     def __post_init__(self):
         checks.one_of(self, "method", METHODS)
+        checks.one_of(self, "runs_axis", RUNS_AXES)
         checks.one_of(self, "pursuit_demo", PURSUIT_DEMOS)
         checks.one_of(self, "recovery_demo", RECOVERY_DEMOS)
         checks.int_in(self, 1, checks.SEEDS, "seeds")
@@ -121,6 +129,24 @@ class PipelineConfig:
                          max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
 
 
+def over_runs(fn, in_axes: tuple, how: str):
+    """`fn` over the leading run (seed) axis of the arguments whose in_axes entry is 0
+    (None: shared by every run). "vmap": jax.vmap. "map": jax.lax.map, one run after
+    another in the same compiled call, so each run computes exactly what it computes
+    alone (its result never depends on how many runs share the call)."""
+    if how == "vmap":
+        return jax.vmap(fn, in_axes=in_axes)
+
+    def mapped(*args):
+        def one(xs):
+            it = iter(xs)
+            return fn(*(next(it) if ax == 0 else a for a, ax in zip(args, in_axes, strict=True)))
+
+        return jax.lax.map(one, tuple(a for a, ax in zip(args, in_axes, strict=True) if ax == 0))
+
+    return mapped
+
+
 def seed_keys(seeds: int, stage: int) -> jax.Array:
     """Training keys [seeds] of one stage: fold_in(PRNGKey(seed), stage)."""
     return jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), stage))(jnp.arange(seeds))
@@ -156,7 +182,7 @@ def pursuit_chunk_fn(cfg: PipelineConfig, learn: bool):
     hyper = cfg.pursuit_hyper.make().stack(cfg.seeds)
     demo = reference.lead_pursuit if cfg.pursuit_demo == "lead" else None
     chunk = pursuit.make_chunk(env, cfg.pursuit, cfg.chunk_steps, learn, demo)
-    fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)), donate_argnums=0)
+    fn = jax.jit(over_runs(chunk, (0, 0, None), cfg.runs_axis), donate_argnums=0)
     return lambda runner: fn(runner, hyper, env.params)
 
 
@@ -200,14 +226,15 @@ def train_discriminator(cfg: PipelineConfig, pursuit_actor_params):
         g_rows = jnp.swapaxes(test_roll.g, 1, 2).reshape(-1)
         return d_params, losses, test, g_rows
 
-    d_params, losses, test, g_rows = jax.jit(jax.vmap(one_seed))(
+    d_params, losses, test, g_rows = jax.jit(over_runs(one_seed, (0, 0), cfg.runs_axis))(
         seed_keys(cfg.seeds, 2), pursuit_actor_params
     )
     return d_params, {"losses": losses, "test": test, "g": g_rows}
 
 
 def discriminator_scores(cfg: PipelineConfig, d_params, held_out, epsilon: float):
-    fn = jax.vmap(lambda p, d, g: discriminator.switch_scores(cfg.disc, p, d, g, epsilon))
+    fn = over_runs(lambda p, d, g: discriminator.switch_scores(cfg.disc, p, d, g, epsilon),
+                   (0, 0, 0), cfg.runs_axis)  # fmt: skip
     return jax.device_get(fn(d_params, held_out["test"], held_out["g"]))
 
 
@@ -241,7 +268,7 @@ def recovery_chunk_fn(cfg: PipelineConfig, learn: bool):
     chunk = recovery.make_recovery_chunk(
         env, cfg.recovery, cfg.disc, cfg.pursuit, cfg.chunk_steps, learn, demo, shield
     )
-    fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, 0, None)), donate_argnums=0)
+    fn = jax.jit(over_runs(chunk, (0, 0, 0, None), cfg.runs_axis), donate_argnums=0)
     return lambda runner, frozen, level: fn(
         runner, frozen, hyper, envs.curriculum_params(env.params, level)
     )
@@ -294,7 +321,7 @@ def evaluate_policy(
                                      max_steps)  # fmt: skip
 
     # blocks of EVAL_BLOCK episodes bound the memory (msmar_jax.memory); a bar when many
-    run = jax.jit(jax.vmap(one, in_axes=(0, None)))
+    run = jax.jit(over_runs(one, (0, None), cfg.runs_axis))
     starts = range(0, keys.shape[0], EVAL_BLOCK)
     bar = tqdm.tqdm(starts, desc=f"evaluate {policy}", unit="block", file=sys.stderr,
                     disable=len(starts) < 2, leave=False)  # fmt: skip

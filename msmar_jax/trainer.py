@@ -36,7 +36,7 @@ DAMAGED = "checkpoints.damaged"  # where --resume moves the checkpoints it skips
 # PipelineConfig keys that decide stage 1, and those that decide stage 2 besides them
 # (the env of stage 2 included)
 STAGE1_KEYS = (
-    "seeds", "chunk_steps", "pursuit_evader", "pursuit", "pursuit_hyper",
+    "seeds", "runs_axis", "chunk_steps", "pursuit_evader", "pursuit", "pursuit_hyper",
     "pursuit_warmup_chunks", "pursuit_demo", "pursuit_chunks",
 )  # fmt: skip
 STAGE2_KEYS = ("train_scenario", "levels", "disc", "eval_evader")
