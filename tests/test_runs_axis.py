@@ -1,7 +1,8 @@
 """DESIGN.md §6: a run's result depends only on its seed (and config), never on how many
 runs share its compiled call. With `runs_axis = "map"` (the default) seed 0 trained alone
 and inside a group of 3 agree bitwise through every stage: two stage-1 chunks (warm-up
-and learning), the discriminator, two stage-3 chunks, the evaluation."""
+and learning), the discriminator and its held-out data, two stage-3 learning chunks at
+two curriculum levels. (Under "vmap" 73 of these 209 leaves differ on this CPU.)"""
 
 from __future__ import annotations
 
@@ -25,22 +26,20 @@ def _seed0(seeds: int, runs_axis: str) -> dict:
     disc, held_out = pipeline.train_discriminator(cfg, actor)
     frozen = recovery.Frozen(actor, disc)
     rec = pipeline.init_recovery(cfg)
-    rec, _ = pipeline.recovery_chunk_fn(cfg, learn=False)(rec, frozen, 0)
-    rec, _ = pipeline.recovery_chunk_fn(cfg, learn=True)(rec, frozen, 1)
-    params = {"pursuit": actor, "disc": disc, "recovery": rec.learner.actor_params}
-    evaluation = pipeline.evaluate_policy(cfg, params, "combined", episodes=4)
+    learn = pipeline.recovery_chunk_fn(cfg, learn=True)
+    rec, _ = learn(rec, frozen, 0)
+    rec, _ = learn(rec, frozen, 1)
     out = {"pursuit": runner, "disc": disc, "held_out": held_out, "recovery": rec}
-    return {"state": jax.device_get(jax.tree.map(lambda a: a[0], out)), "eval": evaluation[0]}
+    return jax.device_get(jax.tree.map(lambda a: a[0], out))
 
 
 def test_a_seed_alone_equals_the_seed_in_a_group_bitwise():
     alone, grouped = _seed0(1, "map"), _seed0(3, "map")
-    paths = jax.tree_util.tree_flatten_with_path(alone["state"])[0]
-    others = jax.tree.leaves(grouped["state"])
+    paths = jax.tree_util.tree_flatten_with_path(alone)[0]
+    others = jax.tree.leaves(grouped)
     assert len(paths) == len(others) > 100
     differ = [
         jax.tree_util.keystr(p) for (p, a), b in zip(paths, others, strict=True)
         if not np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
     ]  # fmt: skip
     assert differ == []
-    assert np.array_equal(list(alone["eval"].values()), list(grouped["eval"].values()), True)

@@ -584,3 +584,20 @@ def test_load_policy_checks_its_inputs_and_matches_the_trainer(finished):
         state.obs, state.metrics["g"]
     )
     np.testing.assert_allclose(np.asarray(act(state.obs)), np.asarray(expected), atol=1e-6)
+
+
+def test_truncated_checkpoints_give_one_line_without_asyncio_noise(work, finished, tmp_path):
+    import shutil
+
+    run = tmp_path / "truncated"
+    shutil.copytree(finished, run)
+    steps = _finalised_steps(run / "checkpoints")
+    for step in steps:
+        big = _largest_file(run / "checkpoints" / str(step) / "state")
+        big.write_bytes(big.read_bytes()[:10])
+    proc = _train(work, run, "--resume", config_file=False)
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 1, stderr
+    lines = stderr.strip().splitlines()
+    assert "no intact checkpoint" in lines[-1] and "content hash" in lines[-1]
+    assert "Traceback" not in stderr and "Event loop is closed" not in stderr
