@@ -75,32 +75,49 @@ def _check(out, progress, num_timesteps):
     assert action.shape == (3,) and np.all(np.abs(np.asarray(action)) <= 1.0)
 
 
-def test_brax_ppo_trains_on_msmar_pursuit(env):
+def _train_and_check(name, train, env, num_timesteps, **kwargs):
+    """Run one brax trainer on the env with the arguments both tests share, then check
+    its params, metrics, progress and policy."""
     progress = []
     t0 = time.perf_counter()
-    out = ppo.train(
-        environment=env, num_timesteps=4096, num_envs=8, episode_length=EPISODE,
-        unroll_length=8, batch_size=8, num_minibatches=4, num_updates_per_batch=1,
+    out = train(
+        environment=env, num_timesteps=num_timesteps, num_envs=8, episode_length=EPISODE,
         num_evals=1, num_eval_envs=4, seed=1,
-        network_factory=functools.partial(
-            ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(16,),
-            value_hidden_layer_sizes=(16,),
-        ),
-        progress_fn=lambda step, m: progress.append((step, m)),
+        progress_fn=lambda step, m: progress.append((step, m)), **kwargs,
     )  # fmt: skip
-    print(f"brax PPO, 4096 env steps: {time.perf_counter() - t0:.1f} s")
-    _check(out, progress, 4096)
+    print(f"brax {name}, {num_timesteps} env steps: {time.perf_counter() - t0:.1f} s")
+    _check(out, progress, num_timesteps)
+
+
+def test_brax_ppo_trains_on_msmar_pursuit(env):
+    networks = functools.partial(
+        ppo_networks.make_ppo_networks,
+        policy_hidden_layer_sizes=(16,),
+        value_hidden_layer_sizes=(16,),
+    )
+    _train_and_check(
+        "PPO",
+        ppo.train,
+        env,
+        4096,
+        unroll_length=8,
+        batch_size=8,
+        num_minibatches=4,
+        num_updates_per_batch=1,
+        network_factory=networks,
+    )
 
 
 def test_brax_sac_trains_on_msmar_pursuit(env):
-    progress = []
-    t0 = time.perf_counter()
-    out = sac.train(
-        environment=env, num_timesteps=2048, num_envs=8, episode_length=EPISODE,
-        batch_size=32, min_replay_size=64, max_replay_size=2048, grad_updates_per_step=1,
-        num_evals=1, num_eval_envs=4, seed=1,
-        network_factory=functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(16,)),
-        progress_fn=lambda step, m: progress.append((step, m)),
-    )  # fmt: skip
-    print(f"brax SAC, 2048 env steps: {time.perf_counter() - t0:.1f} s")
-    _check(out, progress, 2048)
+    networks = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(16,))
+    _train_and_check(
+        "SAC",
+        sac.train,
+        env,
+        2048,
+        batch_size=32,
+        min_replay_size=64,
+        max_replay_size=2048,
+        grad_updates_per_step=1,
+        network_factory=networks,
+    )
