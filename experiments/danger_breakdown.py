@@ -9,11 +9,10 @@ fired (a short lead means a late switch; a long one, a recovery that failed).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import pathlib
 import sys
-
-BLOCKS = {"test": 0, "validation": 2}
 
 
 def main(argv=None) -> int:
@@ -21,21 +20,27 @@ def main(argv=None) -> int:
     ap.add_argument("run_dir", type=pathlib.Path)
     ap.add_argument("--eps", type=float, default=None, help="switch threshold (default: the run's)")
     ap.add_argument("--episodes", type=int, default=256)
-    ap.add_argument("--keys", choices=tuple(BLOCKS), default="validation")
+    ap.add_argument("--keys", choices=("validation", "test"), default="validation")
     args = ap.parse_args(argv)
 
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
-    from msmar_jax import evaluate, pipeline, run_io
+    from msmar_jax import methods
+    from msmar_jax.runs import evaluate, run_io
 
     cfg, params = run_io.load_run(args.run_dir)
+    method = methods.get(cfg.method)
     eps = cfg.epsilon if args.eps is None else args.eps
     env = cfg.eval_env()
-    keys = evaluate.eval_keys(args.episodes, BLOCKS[args.keys])
+    keys = evaluate.eval_keys(args.episodes, args.keys)
+    policy, part, field = method.threshold
+    hyper = method.hyper(cfg)
+    hyper = {**hyper, part: hyper[part].replace(**{field: jnp.float32(eps)})}
 
     def one(p):
-        act = pipeline.policy_fn(cfg, "combined", p, eps)
+        act = functools.partial(method.policies[policy].act, cfg, p, hyper)
         return evaluate.run_episodes(env, env.params, act, keys, int(env.params.max_steps),
                                      return_rows=True)[1]  # fmt: skip
 

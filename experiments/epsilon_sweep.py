@@ -1,6 +1,8 @@
 """Choose the switch threshold epsilon of a trained run on a validation key stream
-(evaluation block 2, disjoint from the held-out test keys of block 0 and from training),
-then evaluate the chosen epsilon on the test keys.
+(`evaluate.STREAMS["validation"]`, disjoint from the held-out test keys and from
+training), then evaluate the chosen epsilon on the test keys. Epsilon is a traced value:
+the whole grid is ONE compiled call per block of episodes (thresholds x seeds runs), no
+recompilation per value.
 
     python experiments/epsilon_sweep.py runs/full --eps=-0.3,-0.2,-0.1,0.0,0.1
 """
@@ -11,8 +13,6 @@ import argparse
 import dataclasses
 import pathlib
 import sys
-
-VALIDATION_BLOCK = 2
 
 
 def main(argv=None) -> int:
@@ -28,22 +28,26 @@ def main(argv=None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
 
-    from msmar_jax import evaluate, pipeline, run_io
+    from msmar_jax import methods
+    from msmar_jax.runs import evaluate, run_io, spec
 
     cfg, params = run_io.load_run(args.run_dir)
+    method = methods.get(cfg.method)
+    hyper = spec.RunSpec.of(method, cfg).hyper
     trained_eps = cfg.epsilon
     val_cfg = dataclasses.replace(cfg, eval_episodes=args.episodes)
+    per_eps = evaluate.evaluate_thresholds(method, val_cfg, params, hyper, grid,
+                                           stream="validation")  # fmt: skip
     rows = []
-    for eps in grid:
-        ms = pipeline.evaluate_policy(val_cfg, params, "combined", epsilon=eps,
-                                      block=VALIDATION_BLOCK)  # fmt: skip
+    for eps, ms in zip(grid, per_eps, strict=True):
         summ = evaluate.summarise(ms)
         rows.append({"epsilon": eps, "metrics": summ})
         print(f"validation eps={eps:+.2f}: " + "  ".join(
             f"{k}={summ[k]['mean']:.3f}" for k in
             ("success_rate", "zero_danger_rate", "reach_avoid_rate", "crash_rate")))  # fmt: skip
     best = max(rows, key=lambda r: r["metrics"]["reach_avoid_rate"]["mean"])["epsilon"]
-    po, ms = pipeline.evaluate_methods(cfg, params, best)
+    (ms,) = evaluate.evaluate_thresholds(method, cfg, params, hyper, [best])
+    po = evaluate.evaluate_policy(method, cfg, params, hyper, "pursuit")
     test = {
         "method": "msmar", "seeds": cfg.seeds, "episodes": cfg.eval_episodes,
         "epsilon": best, "trained_with_epsilon": trained_eps,

@@ -22,8 +22,12 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import envs
-from msmar_jax import config, discriminator, encoders, pipeline, recovery, trainer
-from msmar_jax.pipeline import PipelineConfig
+from msmar_jax import methods
+from msmar_jax.core import networks as encoders
+from msmar_jax.methods.msmar import config as pipeline
+from msmar_jax.methods.msmar import discriminator, recovery
+from msmar_jax.methods.msmar.config import PipelineConfig
+from msmar_jax.runs import config, plan
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TOML = REPO / "experiments/configs/msmar.toml"
@@ -80,7 +84,7 @@ def _load_refused(path: pathlib.Path, sets=(), profile=None) -> str:
 def test_defaults_and_the_toml_profiles_are_within_the_bounds():
     assert config.load(TOML) == PipelineConfig() == config.load(TOML, "full")
     for name in config.profiles(TOML):
-        trainer.plan(config.load(TOML, name))
+        plan.plan(methods.get("msmar"), config.load(TOML, name))
 
 
 @pytest.mark.parametrize("key", INT_KEYS)
@@ -297,7 +301,7 @@ def _check(load, *where: str):
         return
     event("loaded")
     assert isinstance(cfg, PipelineConfig)
-    assert trainer.plan(cfg)
+    assert plan.plan(methods.get(cfg.method), cfg)
     for key in SCHEMA:
         value = cfg
         for part in key.split("."):

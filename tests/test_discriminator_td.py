@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msmar_jax import discriminator
+from msmar_jax.methods.msmar import discriminator
 
 CFG = discriminator.DiscriminatorConfig(
     target="td", n_heads=3, hidden=(32,), batch_size=64, fit_steps=1500, lr=3e-3,
@@ -28,7 +28,8 @@ def _rollout(g_env, t_len, terminated=None, g_next=None):
 
 def _fit(roll):
     params = discriminator.init_discriminator(jax.random.PRNGKey(0), CFG, roll.obs.shape[-1])
-    params, losses = jax.jit(lambda k, p: discriminator.fit_td(k, CFG, roll, p))(
+    hyper = discriminator.DiscHyper.of(CFG)
+    params, losses = jax.jit(lambda k, p: discriminator.fit_td(k, CFG, roll, p, hyper))(
         jax.random.PRNGKey(1), params
     )
     v = discriminator.predict(CFG, params, jnp.eye(roll.obs.shape[-1]))[:, 0]
@@ -63,9 +64,12 @@ def test_td_needs_mse_and_a_single_head_model():
 
 
 def test_pipeline_trains_a_td_discriminator_on_policy_rollouts():
-    from msmar_jax import ddpg, pipeline
+    from msmar_jax import methods
+    from msmar_jax.core import ddpg
+    from msmar_jax.methods.msmar.config import PipelineConfig
+    from msmar_jax.runs import spec
 
-    cfg = pipeline.PipelineConfig(
+    cfg = PipelineConfig(
         seeds=2, levels=(0,),
         pursuit=ddpg.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), max_obstacles=0),
         disc=discriminator.DiscriminatorConfig(
@@ -75,12 +79,17 @@ def test_pipeline_trains_a_td_discriminator_on_policy_rollouts():
     )  # fmt: skip
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     actor = jax.vmap(lambda k: ddpg.init_ddpg(k, cfg.pursuit, 22).actor_params)(keys)
-    d_params, held = pipeline.train_discriminator(cfg, actor)
+    method = methods.get("msmar")
+    runs, stage = spec.RunSpec.of(method, cfg), method.stage("disc")
+    fn = spec.chunk_fn(stage, cfg, True, cfg.runs_axis)
+    runner, held = fn(spec.init(stage, cfg, runs), {"pursuit": actor}, runs.hyper,
+                      stage.env_params(cfg, None))  # fmt: skip
     assert held["losses"].shape == (2, 40) and np.all(np.isfinite(held["losses"]))
-    scores = pipeline.discriminator_scores(cfg, d_params, held, -0.1)
-    assert all(np.all((0 <= v) & (v <= 1)) for k, v in scores.items() if k != "danger_rows")
+    row, scores = stage.report(cfg, runner, held, runs.hyper)
+    assert scores["epsilon"] == cfg.switch.epsilon
+    rates = [np.asarray(v) for k, v in scores.items() if k not in ("danger_rows", "epsilon")]
+    assert rates and all(np.all((0 <= v) & (v <= 1)) for v in rates)
+    assert row["missed_danger"] == float(np.mean(np.float32(scores["missed_danger"])))
     obs = held["test"].obs[0, :5]
-    assert discriminator.predict(cfg.disc, jax.tree.map(lambda a: a[0], d_params), obs).shape == (
-        5,
-        1,
-    )
+    one = jax.tree.map(lambda a: a[0], stage.result(runner))
+    assert discriminator.predict(cfg.disc, one, obs).shape == (5, 1)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msmar_jax.encoders import (
+from msmar_jax.core.networks import (
     ENCODER_KINDS,
     AttentionEncoder,
     LSTMEncoder,

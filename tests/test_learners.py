@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 import envs
-from msmar_jax import ddpg, evaluate, pursuit, replay
+from msmar_jax.core import ddpg, replay, rollout
+from msmar_jax.methods.msmar import pursuit
+from msmar_jax.runs import evaluate
 
 OBS = envs.EGO_SIZE
 CFG = ddpg.DDPGConfig(actor_hidden=(32,), critic_hidden=(64, 64), batch_size=64, max_obstacles=0)
@@ -107,19 +109,25 @@ TINY = ddpg.DDPGConfig(
 @pytest.fixture(scope="module")
 def tiny_chunk():
     env = envs.make("pursuit", evader="straight", max_obstacles=0)
-    chunk = chex.assert_max_traces(pursuit.make_chunk(env, TINY, steps=6, learn=True), n=1)
-    fn = jax.jit(jax.vmap(chunk, in_axes=(0, 0, None)))
-    init = jax.jit(jax.vmap(lambda k: pursuit.init_runner(k, env, TINY, env.params)))
+    step = rollout.Step(env, TINY, True, pursuit.act, pursuit.make_transition,
+                        pursuit.learner_hyper, options=(TINY.actor(), None))  # fmt: skip
+
+    def six_steps(runner, frozen, hyper, params):
+        return rollout.chunk(step, 6, runner, frozen, hyper, params)
+
+    chunk = chex.assert_max_traces(six_steps, n=1)
+    fn = jax.jit(jax.vmap(chunk, in_axes=(0, None, 0, None)))
+    init = jax.jit(jax.vmap(lambda k: rollout.init_runner(k, env, TINY, env.params)))
     return env, fn, init
 
 
 def test_chunk_traces_once_and_is_deterministic(tiny_chunk):
     env, fn, init = tiny_chunk
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1), jax.random.PRNGKey(0)])
-    hyper = ddpg.Hyper.make().stack(3)
+    hyper = {"pursuit": ddpg.Hyper.make().stack(3)}
     runner = init(keys)
-    runner, _ = fn(runner, hyper, env.params)
-    runner, _ = fn(runner, hyper, env.params)  # a second call must not retrace
+    runner, _ = fn(runner, {}, hyper, env.params)
+    runner, _ = fn(runner, {}, hyper, env.params)  # a second call must not retrace
     leaves = [np.asarray(a) for a in jax.tree.leaves(runner.learner.actor_params)]
     assert all(np.array_equal(a[0], a[2]) for a in leaves), "same seed must repeat bitwise"
     assert any(not np.array_equal(a[0], a[1]) for a in leaves), "two seeds must differ"
@@ -159,7 +167,7 @@ def test_run_episodes_reach_avoid_matches_success_without_danger():
 @pytest.mark.parametrize("cost", ["g", "g_clamped"])
 def test_recovery_reward_by_hand(cost):
     """-C(s') + crash penalty + closing_weight (R - R') / 1000 m, on hand-set metrics."""
-    from msmar_jax import recovery
+    from msmar_jax.methods.msmar import recovery
 
     env = envs.make("spheres_paper", evader="flee")
     s = env.reset(jax.random.PRNGKey(0))
@@ -167,12 +175,14 @@ def test_recovery_reward_by_hand(cost):
     s = s.replace(metrics={**metrics, "range": jnp.float32(5000.0)})
     rows = [(-0.4, 0.0, 4700.0), (0.3, 0.0, 5200.0), (1.0, 1.0, 4000.0)]
     cfg = recovery.RecoveryConfig(cost=cost, crash_penalty=-50.0, closing_weight=0.5)
+    hyper = recovery.RecoveryHyper(ddpg.Hyper.make(), jnp.float32(-50.0), jnp.float32(0.5),
+                                   jnp.float32(0.0))  # fmt: skip
     for g, crash, r_next in rows:
         nxt = s.replace(
             metrics={**metrics, "g": jnp.float32(g), "crash": jnp.float32(crash),
                      "range": jnp.float32(r_next)},
         )  # fmt: skip
-        t = recovery.recovery_transition(cfg, s, jnp.zeros(3), nxt)
+        t = recovery.recovery_transition(cfg, hyper, s, jnp.zeros(3), nxt)
         c = max(g, 0.0) if cost == "g_clamped" else g
         want = -c - 50.0 * crash + 0.5 * (5000.0 - r_next) / 1000.0
         np.testing.assert_allclose(float(t.reward), want, rtol=1e-6)
@@ -193,7 +203,7 @@ def test_actor_loss_bc_term_by_hand():
     np.testing.assert_allclose(float(plain), -q.mean(), rtol=1e-5)
     with_demo = batch.replace(demo_action=demo)
     loss, m = ddpg.actor_loss(state.actor_params, state.critic_params, with_demo,
-                              bc_weight=0.4, **kw)  # fmt: skip
+                              bc_weight=jnp.float32(0.4), **kw)  # fmt: skip
     bc = np.mean((pi - np.asarray(demo)) ** 2)
     np.testing.assert_allclose(float(m["bc_loss"]), bc, rtol=1e-5)
     np.testing.assert_allclose(float(loss), -q.mean() + 0.4 * np.abs(q).mean() * bc, rtol=1e-5)
@@ -217,7 +227,7 @@ def test_bc_actor_imitates_demonstrator_on_probe():
     @jax.jit
     def train(state, key):
         def body(state, k):
-            return ddpg.update(CFG, state, batch(k), hyper, bc_weight=100.0)[0], None
+            return ddpg.update(CFG, state, batch(k), hyper, bc_weight=jnp.float32(100.0))[0], None
 
         return jax.lax.scan(body, state, jax.random.split(key, 800))[0]
 

@@ -6,7 +6,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from msmar_jax.plotting import EpisodeTrace, ObstacleSet, plot_episode
+from msmar_jax.cli.plotting import EpisodeTrace, ObstacleSet, plot_episode
 
 D_SAFE, Z_FLOOR, Z_CEILING, H_ALT = 1000.0, 1000.0, 12000.0, 500.0
 

@@ -1,16 +1,22 @@
 """Saving a run and loading it back as a policy: round trip and damaged files."""
 
+import pathlib
+
 import jax
 import numpy as np
 import pytest
 
 import envs
 import msmar_jax
-from msmar_jax import ddpg, discriminator, pipeline, run_io
+from msmar_jax.core import ddpg
+from msmar_jax.methods.msmar import config as msmar_config
+from msmar_jax.methods.msmar import discriminator
+from msmar_jax.runs import run_io
 
-CFG = pipeline.PipelineConfig(
+CFG = msmar_config.PipelineConfig(
     seeds=2,
-    recovery_hyper=ddpg.HyperConfig(gamma=0.95, epsilon=0.1),
+    recovery_hyper=ddpg.HyperConfig(gamma=0.95),
+    switch=msmar_config.SwitchConfig(epsilon=0.1),
     pursuit=ddpg.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), max_obstacles=0),
     disc=discriminator.DiscriminatorConfig(hidden=(8,), n_heads=3),
 )
@@ -77,7 +83,7 @@ def test_mismatched_checkpoint_names_the_params(saved, tmp_path):
 
 
 def test_content_hashes_find_every_kind_of_damage(tmp_path):
-    from msmar_jax import integrity
+    from msmar_jax.runs import integrity
 
     d = tmp_path / "ckpt"
     (d / "sub").mkdir(parents=True)
@@ -107,16 +113,41 @@ def test_content_hashes_find_every_kind_of_damage(tmp_path):
 
 @pytest.mark.parametrize("bc_weight", [0.0, 0.4])
 def test_replay_estimate_matches_the_allocated_buffers(bc_weight):
-    """DESIGN.md §3.5: the estimate made before allocating equals the recovery buffers'
-    bytes (with and without the stored demonstrator actions of bc)."""
+    """DESIGN.md §3.5: the stage-3 estimate made before allocating is the runners' bytes
+    plus one update's; a replay item is obs, next_obs, action, reward, terminated (f32)
+    and, with bc, the demonstrator's action (counted by hand)."""
     import dataclasses
 
-    from msmar_jax import recovery
+    from msmar_jax import methods
+    from msmar_jax.core import replay
+    from msmar_jax.methods.msmar import recovery
+    from msmar_jax.runs import spec
 
     rec = recovery.RecoveryConfig(
         ddpg=dataclasses.replace(CFG.recovery.ddpg, buffer_capacity=1000), bc_weight=bc_weight
     )
     cfg = dataclasses.replace(CFG, recovery=rec)
-    runner = jax.eval_shape(lambda: pipeline.init_recovery(cfg))
-    allocated = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(runner.buffer.items))
-    assert pipeline.recovery_replay_bytes(cfg) == allocated
+    stage = methods.get("msmar").stage("recovery")
+    runner = spec.abstract_runner(stage, cfg, cfg.seeds)
+    obs = cfg.train_env().observation_size
+    item = 4 * (2 * obs + 3 + 1 + 1) + (12 if bc_weight > 0 else 0)
+    assert replay.item_bytes(runner.buffer) == item
+    buffers = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(runner.buffer.items))
+    assert buffers == cfg.seeds * 1000 * item
+    allocated = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(runner))
+    update = cfg.seeds * rec.ddpg.batch_size * (item + 4 * 4 * (128 + 128 + 128 + 128))
+    assert stage.memory(cfg, cfg.seeds) == allocated + update
+
+
+def test_config_of_an_earlier_version_reads_epsilon_as_the_switchs(tmp_path):
+    """Run directories written before the restructure keep `recovery_hyper.epsilon`; they
+    load with it as `switch.epsilon` (the recorded results' own config.toml)."""
+    from msmar_jax.runs import config
+
+    old = pathlib.Path(__file__).parents[1] / "experiments/results/defaults_map/config.toml"
+    assert "epsilon = -0.1" in old.read_text().split("[recovery_hyper]")[1].split("[")[0]
+    cfg = config.load(old)
+    assert cfg.switch.epsilon == -0.1 and not hasattr(cfg.recovery_hyper, "epsilon")
+    assert cfg.recovery.bc_weight == 0.4 and cfg.seeds == 8
+    with pytest.raises(config.ConfigError, match="unknown key 'recovery_hyper.epsilon'"):
+        config.resolve({"switch": {"epsilon": 0.1}, "recovery_hyper": {"epsilon": 0.2}}, "x")

@@ -1,8 +1,11 @@
-"""DESIGN.md §6: a run's result depends only on its seed (and config), never on how many
-runs share its compiled call. With `runs_axis = "map"` (the default) seed 0 trained alone
-and inside a group of 3 agree bitwise through every stage: two stage-1 chunks (warm-up
-and learning), the discriminator and its held-out data, two stage-3 learning chunks at
-two curriculum levels. (Under "vmap" 73 of these 209 leaves differ on this CPU.)"""
+"""DESIGN.md §6, ARCHITECTURE.md rule 2: a run's result depends only on its seed and its
+traced hyper values, never on which other runs share its compiled call. With
+`runs_axis = "map"` (the default) run 0 trained alone and inside a group of 8 whose
+other runs have other seeds AND other hyper values (learning rates, noise, the
+discriminator's lr, crash penalty, bc weight, the switch's epsilon) agree bitwise
+through every stage: two stage-1 chunks (warm-up and learning), the discriminator and
+its held-out data, two stage-3 learning chunks at two curriculum levels. (Under "vmap"
+the seeds alone already break it: many leaves differ on this CPU.)"""
 
 from __future__ import annotations
 
@@ -12,34 +15,63 @@ import jax
 import numpy as np
 from test_train_cli import TINY
 
-from msmar_jax import config, pipeline, recovery
+from msmar_jax import methods
+from msmar_jax.runs import config, spec
+
+METHOD = methods.get("msmar")
+OTHERS = [  # the other 7 runs of the group: another seed and other traced values each
+    ("pursuit_hyper.actor_lr=1e-3", "switch.epsilon=0.2"),
+    ("pursuit_hyper.noise_std=0.4", "recovery.crash_penalty=-5.0"),
+    ("disc.lr=3e-3", "recovery_hyper.critic_lr=3e-4"),
+    ("recovery.bc_weight=1.0", "pursuit_hyper.tau=0.05"),
+    ("recovery_hyper.gamma=0.9", "switch.epsilon=-0.5"),
+    ("recovery.closing_weight=0.5", "pursuit_hyper.gamma=0.9"),
+    ("disc.lr=1e-4", "recovery_hyper.noise_std=0.05"),
+]
 
 
-def _seed0(seeds: int, runs_axis: str) -> dict:
-    cfg = config.resolve(
-        tomllib.loads(TINY), "tiny", None, [f"seeds={seeds}", f'runs_axis="{runs_axis}"']
-    )
-    runner = pipeline.init_pursuit(cfg)
-    runner, _ = pipeline.pursuit_chunk_fn(cfg, learn=False)(runner)
-    runner, _ = pipeline.pursuit_chunk_fn(cfg, learn=True)(runner)
-    actor = runner.learner.actor_params
-    disc, held_out = pipeline.train_discriminator(cfg, actor)
-    frozen = recovery.Frozen(actor, disc)
-    rec = pipeline.init_recovery(cfg)
-    learn = pipeline.recovery_chunk_fn(cfg, learn=True)
-    rec, _ = learn(rec, frozen, 0)
-    rec, _ = learn(rec, frozen, 1)
-    out = {"pursuit": runner, "disc": disc, "held_out": held_out, "recovery": rec}
-    return jax.device_get(jax.tree.map(lambda a: a[0], out))
+def _cfg(*sets: str):
+    return config.resolve(tomllib.loads(TINY), "tiny", None, ["recovery.bc_weight=0.4", *sets])
 
 
-def test_a_seed_alone_equals_the_seed_in_a_group_bitwise():
-    alone, grouped = _seed0(1, "map"), _seed0(3, "map")
-    paths = jax.tree_util.tree_flatten_with_path(alone)[0]
-    others = jax.tree.leaves(grouped)
+def _train(cfgs: list, seeds: list[int]) -> dict:
+    """The first chunks of every stage for the runs (cfgs[i], seeds[i]), one compiled
+    call per chunk for all of them."""
+    cfg = cfgs[0]
+    runs = spec.RunSpec.of_configs(METHOD, cfgs, seeds, axis="map")
+    out, frozen = {}, {}
+    plan = {"pursuit": [False, True], "disc": [True], "recovery": [True, True]}
+    for stage in METHOD.stages:
+        runner = spec.init(stage, cfg, runs)
+        levels = [b.level for b in stage.blocks(cfg) if b.learn] * 2
+        for learn, level in zip(plan[stage.name], levels, strict=False):
+            fn = spec.chunk_fn(stage, cfg, learn, runs.axis)
+            runner, metrics = fn(runner, frozen, runs.hyper, stage.env_params(cfg, level))
+        out[stage.name], out[f"{stage.name}/last_metrics"] = runner, metrics
+        frozen[stage.name] = stage.result(runner)
+    return jax.device_get(out)
+
+
+def test_a_run_alone_equals_the_run_in_a_group_of_8_with_other_hyper_values():
+    base = _cfg()
+    group = [base] + [_cfg(*sets) for sets in OTHERS]
+    assert len({c.seeds for c in group}) == 1 and len(set(group)) == 8  # 8 distinct runs
+    alone, grouped = _train([base], [0]), _train(group, [0, 11, 12, 13, 14, 15, 16, 17])
+    paths = jax.tree_util.tree_flatten_with_path(jax.tree.map(lambda a: a[0], alone))[0]
+    others = jax.tree.leaves(jax.tree.map(lambda a: a[0], grouped))
     assert len(paths) == len(others) > 100
     differ = [
         jax.tree_util.keystr(p) for (p, a), b in zip(paths, others, strict=True)
         if not np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
     ]  # fmt: skip
     assert differ == []
+    # the group's other runs really are other runs: every one has its own stage-3 actor
+    actor = np.asarray(jax.tree.leaves(grouped["recovery"].learner.actor_params)[0])
+    assert all(not np.array_equal(actor[0], actor[k]) for k in range(1, 8))
+
+
+def test_per_run_hyper_values_are_stacked_from_the_configs():
+    group = [_cfg(), _cfg(*OTHERS[0])]
+    runs = spec.RunSpec.of_configs(METHOD, group, [0, 0], axis="map")
+    np.testing.assert_allclose(np.asarray(runs.hyper["pursuit"].actor_lr), [3e-4, 1e-3])
+    np.testing.assert_allclose(np.asarray(runs.hyper["switch"].epsilon), [-0.1, 0.2])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from msmar_jax.stats import mean_ci, paired_difference, success_time_summary
+from msmar_jax.core.stats import mean_ci, paired_difference, success_time_summary
 
 
 def test_mean_ci_hand_numbers():

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from msmar_jax.targets import (
+from msmar_jax.core.targets import (
     episode_reach_avoid_values,
     reach_avoid_values,
     td_safety_target,

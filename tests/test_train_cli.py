@@ -17,7 +17,11 @@ import jsonschema
 import numpy as np
 import pytest
 
-from msmar_jax import cli, config, integrity, memory, pipeline, run_io, train_cmd, trainer
+from msmar_jax import cli, methods
+from msmar_jax.cli import train as train_cmd
+from msmar_jax.runs import checkpoint, config, evaluate, integrity, memory, run_io, spec, trainer
+
+METHOD = methods.get("msmar")
 
 TINY = """
 seeds = 2
@@ -74,7 +78,7 @@ SCHEMA = {
         "metrics": {
             "type": "object",
             "additionalProperties": False,
-            "required": list(pipeline.evaluate.METRICS),
+            "required": list(evaluate.METRICS),
             "patternProperties": {
                 ".*": {
                     "type": "object",
@@ -181,13 +185,15 @@ def test_resume_after_sigkill_is_bitwise_equal(work, finished):
 def test_checkpoint_round_trip_restores_everything(tmp_path):
     cfg = config.resolve(tomllib.loads(TINY), "tiny")
     t = trainer.Trainer(cfg, tmp_path, progress=False)
-    runner = pipeline.init_pursuit(cfg)
-    runner, _ = pipeline.pursuit_chunk_fn(cfg, learn=False)(runner)
-    runner, _ = pipeline.pursuit_chunk_fn(cfg, learn=True)(runner)
+    stage = METHOD.stage("pursuit")
+    runner = spec.init(stage, cfg, t.runs)
+    for learn in (False, True):
+        fn = spec.chunk_fn(stage, cfg, learn, cfg.runs_axis)
+        runner, _ = fn(runner, {}, t.runs.hyper, stage.env_params(cfg, None))
     state = {"pursuit_runner": runner}
     expected = jax.device_get(state)
-    mngr = t._manager()
-    t.save(mngr, 2, state, {"done": 2, "rows": [], "config": config.dumps(cfg)})
+    mngr = t.ckpt.manager()
+    t.ckpt.save(mngr, 2, state, {"done": 2, "rows": [], "config": config.dumps(cfg)})
     restored, meta = t.restore(mngr, 2)
     assert meta["done"] == 2
     flat_a = jax.tree_util.tree_flatten_with_path(expected)[0]
@@ -213,7 +219,7 @@ def test_non_finite_loss_stops_with_exit_1_keeping_the_checkpoint(work):
     assert steps == [1]  # the warm-up's checkpoint, nothing after it
     assert f"checkpoints/{steps[-1]}" in last
     t = trainer.Trainer(config.load(out / "config.toml"), out, progress=False)
-    state, meta = t.restore(t._manager(), 1)
+    state, meta = t.restore(t.ckpt.manager(), 1)
     assert meta["done"] == 1
     assert bool(trainer._all_finite(state["pursuit_runner"].learner.actor_params))
 
@@ -354,7 +360,7 @@ def _train_from(work, finished, out, setting):
 
 def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
     out = tmp_path / "eps"
-    mine, theirs, disc = _train_from(work, finished, out, "recovery_hyper.epsilon=0.05")
+    mine, theirs, disc = _train_from(work, finished, out, "switch.epsilon=0.05")
     assert mine[: disc + 1] == theirs[: disc + 1]  # stages 1-2 copied, not retrained
     assert len(mine) == len(theirs)
     evaluation = json.loads((out / "evaluation.json").read_text())
@@ -416,7 +422,7 @@ def test_flipped_bytes_in_a_checkpoint_fall_back_to_the_newest_intact(finished, 
     assert f"resuming from {ckpt / str(steps[-2])}" in err
     # the evaluation task was redone from the stage-3 end: the same result as before
     assert (run / "evaluation.json").read_text() == (finished / "evaluation.json").read_text()
-    assert len(list((run / trainer.DAMAGED).iterdir())) == 2  # kept, not deleted
+    assert len(list((run / checkpoint.DAMAGED).iterdir())) == 2  # kept, not deleted
     assert steps[-1] in _finalised_steps(ckpt)  # the redone step saved again, intact
     assert integrity.problem(ckpt / str(steps[-1])) is None
 
@@ -470,22 +476,22 @@ def _tiny(*sets: str):
 
 def test_memory_estimate_counts_the_allocated_runners():
     cfg = _tiny()
-    for init, stage, ddpg_cfg in (
-        (pipeline.init_pursuit, memory.stage1_bytes, cfg.pursuit),
-        (pipeline.init_recovery, memory.stage3_bytes, cfg.recovery.ddpg),
-    ):
-        runner = init(cfg)  # real arrays
+    runs = spec.RunSpec.of(METHOD, cfg)
+    for name, ddpg_cfg in (("pursuit", cfg.pursuit), ("recovery", cfg.recovery.ddpg)):
+        stage = METHOD.stage(name)
+        runner = spec.init(stage, cfg, runs)  # real arrays
         allocated = sum(np.asarray(x).nbytes for x in jax.tree.leaves(runner))
         leaves = jax.tree.leaves(runner.buffer.items)
         item = sum(np.asarray(x).nbytes for x in leaves) // (cfg.seeds * leaves[0].shape[1])
         widths = sum(ddpg_cfg.actor_hidden) + sum(ddpg_cfg.critic_hidden)
         update = cfg.seeds * ddpg_cfg.batch_size * (item + 16 * widths)
-        assert stage(cfg) == allocated + update
+        assert stage.memory(cfg, cfg.seeds) == allocated + update
+        assert memory.estimate(cfg)[name] == allocated + update
     # the evaluation's rows: run_episodes' per-step rows are part of episode_bytes
     env = cfg.eval_env()
-    keys = pipeline.evaluate.eval_keys(3)
+    keys = evaluate.eval_keys(3)
     rows = jax.eval_shape(
-        lambda k: pipeline.evaluate.run_episodes(
+        lambda k: evaluate.run_episodes(
             env, env.params, lambda o, g: (o[:, :3] * 0, g > 0), k, 7, return_rows=True
         )[1],
         keys,
@@ -504,17 +510,20 @@ def test_memory_estimate_of_stage_2_bounds_what_xla_allocates():
 
         return call
 
-    actor = pipeline.init_pursuit(cfg).learner.actor_params
+    runs, stage = spec.RunSpec.of(METHOD, cfg), METHOD.stage("disc")
+    actor = spec.init(METHOD.stage("pursuit"), cfg, runs).learner.actor_params
+    runner = spec.init(stage, cfg, runs)
     import unittest.mock
 
     with (
-        unittest.mock.patch.object(pipeline.jax, "jit", lowering_jit),
+        unittest.mock.patch.object(spec.jax, "jit", lowering_jit),
         pytest.raises(StopIteration),
     ):
-        pipeline.train_discriminator(cfg, actor)
+        fn = spec.chunk_fn(stage, cfg, True, cfg.runs_axis)
+        fn(runner, {"pursuit": actor}, runs.hyper, stage.env_params(cfg, None))
     m = captured["m"]
     xla = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-    assert xla <= memory.stage2_bytes(cfg) <= 3 * xla
+    assert xla <= stage.memory(cfg, cfg.seeds) <= 3 * xla
 
 
 @pytest.mark.parametrize(
@@ -545,9 +554,10 @@ def trainer_default_config():
 
 def test_evaluation_in_blocks_equals_one_call(finished, monkeypatch):
     cfg, params = run_io.load_run(finished)
-    whole = pipeline.evaluate_policy(cfg, params, "combined", episodes=5)
-    monkeypatch.setattr(pipeline, "EVAL_BLOCK", 2)  # 3 blocks: 2 + 2 + 1 episodes
-    blocks = pipeline.evaluate_policy(cfg, params, "combined", episodes=5)
+    hyper = spec.RunSpec.of(METHOD, cfg).hyper
+    whole = evaluate.evaluate_policy(METHOD, cfg, params, hyper, "combined", episodes=5)
+    monkeypatch.setattr(evaluate, "EVAL_BLOCK", 2)  # 3 blocks: 2 + 2 + 1 episodes
+    blocks = evaluate.evaluate_policy(METHOD, cfg, params, hyper, "combined", episodes=5)
     assert run_io.json_safe(blocks) == run_io.json_safe(whole)  # NaN (no success) as None
 
 
@@ -580,9 +590,8 @@ def test_load_policy_checks_its_inputs_and_matches_the_trainer(finished):
     env = cfg.eval_env()
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), 16))
     one = jax.tree.map(lambda a: a[1], params)
-    expected, _ = pipeline.policy_fn(cfg, "combined", one, cfg.epsilon)(
-        state.obs, state.metrics["g"]
-    )
+    policy = METHOD.policies["combined"]
+    expected, _ = policy.act(cfg, one, METHOD.hyper(cfg), state.obs, state.metrics["g"])
     np.testing.assert_allclose(np.asarray(act(state.obs)), np.asarray(expected), atol=1e-6)
 
 
@@ -601,3 +610,32 @@ def test_truncated_checkpoints_give_one_line_without_asyncio_noise(work, finishe
     lines = stderr.strip().splitlines()
     assert "no intact checkpoint" in lines[-1] and "content hash" in lines[-1]
     assert "Traceback" not in stderr and "Event loop is closed" not in stderr
+
+
+FIXTURES = pathlib.Path(__file__).parent / "fixtures"
+
+
+def test_the_restructure_kept_the_numbers(finished):
+    """Issue 9's proof that the move into core/methods/runs changed no behaviour: the
+    tiny run recorded by the code before the move (tests/fixtures/tiny_before.json,
+    commit 8fff51f, `python tests/fixtures/record.py RUN_DIR`) has the same metrics rows
+    (all 10, timing fields aside), the same evaluation.json and the same bytes of the
+    pursuit and recovery params as this run. The discriminator's params differ in the
+    last bit only (its compiled call changed: traced lr, env params and runner as
+    arguments; XLA's CPU code for the same ops depends on the surrounding graph), which
+    here changes no row. tiny_after.json is this run's record: any later change of
+    numbers shows up against it."""
+    import sys
+
+    sys.path.insert(0, str(FIXTURES))
+    from record import record
+
+    now = record(finished)
+    before = json.loads((FIXTURES / "tiny_before.json").read_text())
+    after = json.loads((FIXTURES / "tiny_after.json").read_text())
+    assert now["rows"] == before["rows"] and len(now["rows"]) == 10
+    assert now["evaluation"] == before["evaluation"]
+    for stage in ("pursuit", "recovery"):
+        assert now["params_sha256"][stage] == before["params_sha256"][stage], stage
+    assert now["params_sha256"]["disc"] != before["params_sha256"]["disc"]  # the known bit
+    assert now == after

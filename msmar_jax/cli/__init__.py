@@ -13,11 +13,11 @@ import pathlib
 import sys
 
 COMMANDS = {
-    "train": ("msmar_jax.train_cmd", "train a method for N seeds (checkpointed, --resume)"),
-    "evaluate": ("msmar_jax.evaluate_cmd", "evaluate a run directory on held-out episodes"),
-    "render": ("msmar_jax.render_cmd", "draw one evaluation episode of a run"),
-    "bench": ("msmar_jax.bench", "throughput benchmarks (env, train)"),
-    "demo": ("msmar_jax.demo", "the scripted reference pursuers' table and picture"),
+    "train": ("msmar_jax.cli.train", "train a method for N seeds (checkpointed, --resume)"),
+    "evaluate": ("msmar_jax.cli.evaluate", "evaluate a run directory on held-out episodes"),
+    "render": ("msmar_jax.cli.render", "draw one evaluation episode of a run"),
+    "bench": ("msmar_jax.cli.bench", "throughput benchmarks (env, train)"),
+    "demo": ("msmar_jax.cli.demo", "the scripted reference pursuers' table and picture"),
 }
 
 
@@ -76,8 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from msmar_jax.integrity import DamagedFile
-    from msmar_jax.trainer import TrainingFailure
+    from msmar_jax.runs.integrity import DamagedFile
+    from msmar_jax.runs.trainer import TrainingFailure
 
     try:
         return int(importlib.import_module(args.module).run(args) or 0)

@@ -5,6 +5,7 @@ clipping, importable pure losses, and one update step. Shapes are static config
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -12,9 +13,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from msmar_jax import checks
-from msmar_jax.encoders import ENCODER_KINDS
-from msmar_jax.networks import Actor, Critic
+from msmar_jax.core import checks, replay
+from msmar_jax.core.networks import ENCODER_KINDS, Actor, Critic
 
 Metrics = dict[str, jax.Array]
 
@@ -64,7 +64,6 @@ class HyperConfig:
     tau: float = 0.005
     noise_std: float = 0.2
     gamma: float = 0.99
-    epsilon: float = 0.0
 
     def __post_init__(self):
         for name in ("actor_lr", "critic_lr"):
@@ -72,7 +71,6 @@ class HyperConfig:
         checks.in_range(self, "tau", 0.0, 1.0, lo_open=True)
         checks.in_range(self, "noise_std", 0.0, 10.0)
         checks.in_range(self, "gamma", 0.0, 1.0, hi_open=True)
-        checks.in_range(self, "epsilon", -1.0, 1.0)
 
     def make(self) -> Hyper:
         return Hyper.make(**dataclasses.asdict(self))
@@ -87,14 +85,11 @@ class Hyper:
     tau: jax.Array
     noise_std: jax.Array
     gamma: jax.Array
-    epsilon: jax.Array  # switch threshold (combined agent only)
 
     @staticmethod
-    def make(
-        actor_lr=3e-4, critic_lr=1e-3, tau=0.005, noise_std=0.2, gamma=0.99, epsilon=0.0
-    ) -> Hyper:
+    def make(actor_lr=3e-4, critic_lr=1e-3, tau=0.005, noise_std=0.2, gamma=0.99) -> Hyper:
         f = jnp.float32
-        return Hyper(f(actor_lr), f(critic_lr), f(tau), f(noise_std), f(gamma), f(epsilon))
+        return Hyper(f(actor_lr), f(critic_lr), f(tau), f(noise_std), f(gamma))
 
     def stack(self, runs: int) -> Hyper:
         """The same values for `runs` runs (leading axis)."""
@@ -165,17 +160,18 @@ def critic_loss(
 
 def actor_loss(
     actor_params, critic_params, batch: Transition, *, actor: Actor, critic: Critic,
-    bc_weight: float = 0.0,
+    bc_weight: jax.Array | None = None,
 ) -> tuple[jax.Array, Metrics]:  # fmt: skip
-    """-mean Q(s, pi(s)); with bc_weight > 0 and demo actions in the batch, plus the
+    """-mean Q(s, pi(s)); with demo actions in the batch and a (traced) bc_weight, plus the
     behaviour-cloning term bc_weight |Q| mean (pi(s) - a_demo)^2, |Q| = mean |Q(s, pi(s))|
     held constant (TD3+BC's scale-free weighting, Fujimoto & Gu 2021, bc_weight = 1 /
-    alpha)."""
+    alpha). Whether the term exists is static (the batch has demo actions); its weight
+    is traced, so runs with different weights share one compiled update."""
     pi = actor.apply(actor_params, batch.obs)
     q = critic.apply(critic_params, batch.obs, pi)
     loss = -jnp.mean(q)
     metrics = {}
-    if bc_weight > 0.0 and batch.demo_action is not None:
+    if bc_weight is not None and batch.demo_action is not None:
         bc = jnp.mean((pi - batch.demo_action) ** 2)
         loss = loss + bc_weight * jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) * bc
         metrics["bc_loss"] = bc
@@ -190,13 +186,13 @@ def apply_gradients(cfg: DDPGConfig, params, opt_state, grads, lr):
 
 def update(
     cfg: DDPGConfig, state: DDPGState, batch: Transition, hyper: Hyper,
-    critic_loss_fn=critic_loss, bc_weight: float = 0.0,
+    bc_weight: jax.Array | None = None,
 ) -> tuple[DDPGState, Metrics]:  # fmt: skip
     """One critic step, one actor step (`bc_weight`: see :func:`actor_loss`), then Polyak
     averaging of both targets."""
     chex.assert_shape(batch.reward, (cfg.batch_size,))
     actor, critic = cfg.actor(batch.action.shape[-1]), cfg.critic()
-    c_grads, c_metrics = jax.grad(critic_loss_fn, has_aux=True)(
+    c_grads, c_metrics = jax.grad(critic_loss, has_aux=True)(
         state.critic_params, state.target_critic_params, state.target_actor_params, batch,
         gamma=hyper.gamma, actor=actor, critic=critic,
     )  # fmt: skip
@@ -233,3 +229,24 @@ def update(
 def explore(key: jax.Array, action: jax.Array, noise_std: jax.Array) -> jax.Array:
     """Gaussian exploration noise, clipped back into [-1, 1]."""
     return jnp.clip(action + noise_std * jax.random.normal(key, action.shape), -1.0, 1.0)
+
+
+def _sampled_update(cfg: DDPGConfig, buf, hyper: Hyper, bc_weight, learner, key):
+    batch = replay.sample(buf, key, cfg.batch_size)
+    return update(cfg, learner, batch, hyper, bc_weight)
+
+
+def update_many(cfg: DDPGConfig, learner: DDPGState, buf, key, hyper: Hyper, bc_weight=None):
+    """cfg.updates_per_step DDPG updates on fresh samples of the replay `buf`; metrics
+    averaged."""
+    one = functools.partial(_sampled_update, cfg, buf, hyper, bc_weight)
+    learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, cfg.updates_per_step))
+    return learner, jax.tree.map(jnp.mean, metrics)
+
+
+def update_bytes(runs: int, cfg: DDPGConfig, item: int) -> int:
+    """Memory of one update for `runs` runs: the sampled batch (`item` bytes a row) and
+    the forward/backward activations of the actor, critic and their targets (4 passes of
+    batch x widths, f32)."""
+    widths = sum(cfg.actor_hidden) + sum(cfg.critic_hidden)
+    return runs * cfg.batch_size * (item + 4 * widths * 4)

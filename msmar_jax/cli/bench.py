@@ -404,7 +404,7 @@ def _child_argv(args) -> list[str]:
 
 def run(args) -> int:
     if args.what == "train":
-        from msmar_jax import bench_train
+        from msmar_jax.cli import bench_train
 
         seeds = (1, 2) if args.quick else (1, 16)
         report = bench_train.bench_train(seed_counts=seeds, chunks=1 if args.quick else 3)

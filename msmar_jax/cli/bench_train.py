@@ -25,7 +25,8 @@ def _quiet_imports():
         import jax
 
         import envs  # noqa: F401
-        from msmar_jax import ddpg, discriminator, pursuit, recovery  # noqa: F401
+        from msmar_jax import methods  # noqa: F401
+        from msmar_jax.core import ddpg  # noqa: F401
     return jax
 
 
@@ -51,7 +52,7 @@ def update_flops_per_s(seeds: int, repeats: int = 20) -> dict:
     jax = _quiet_imports()
     import jax.numpy as jnp
 
-    from msmar_jax import ddpg
+    from msmar_jax.core import ddpg
 
     cfg = ddpg.DDPGConfig(max_obstacles=0)
     obs = 22
@@ -81,56 +82,39 @@ def update_flops_per_s(seeds: int, repeats: int = 20) -> dict:
 
 
 def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
-    """Train `chunks` chunks of `stage` for `seeds` seeds, mapped over them as
-    `pipeline.over_runs(..., axis)` ("vmap" or "map"); return the record."""
+    """Train `chunks` learning chunks of 100 steps of the default config's `stage` for
+    `seeds` seeds, through the same stage objects and compiled chunk as `msmar train`
+    (`runs.spec.chunk_fn`), the runs mapped as `axis` ("vmap" or "map"); the stages it
+    reads are freshly initialised (the timing does not depend on what they learnt)."""
     jax = _quiet_imports()
-    import jax.numpy as jnp
 
-    import envs
-    from msmar_jax import ddpg, discriminator, pipeline, pursuit, recovery
+    from msmar_jax import methods
+    from msmar_jax.methods.msmar.config import PipelineConfig
+    from msmar_jax.runs import spec
 
-    steps = 100
-    if stage == "pursuit":
-        env = envs.make("pursuit", evader="flee", max_obstacles=0)
-        cfg = ddpg.DDPGConfig(max_obstacles=0, envs_per_seed=8, updates_per_step=4)
-        runner = jax.jit(jax.vmap(lambda k: pursuit.init_runner(k, env, cfg, env.params)))(
-            jax.random.split(jax.random.PRNGKey(0), seeds)
-        )
-        chunk = pursuit.make_chunk(env, cfg, steps, learn=True)
-        fn = jax.jit(pipeline.over_runs(chunk, (0, 0, None), axis))
-        args = (ddpg.Hyper.make().stack(seeds), env.params)
-        per_step_updates, n_envs = cfg.updates_per_step, cfg.envs_per_seed
-    else:
-        from envs import reference
-
-        defaults = pipeline.PipelineConfig()  # the default stage 3, behaviour cloning included
-        env = envs.make("mixed", evader="flee")
-        rc, dc = defaults.recovery, defaults.disc
-        pc = ddpg.DDPGConfig(max_obstacles=0)
-        keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-        runner = jax.jit(jax.vmap(lambda k: recovery.init_recovery(k, env, rc, env.params)))(keys)
-        frozen = recovery.Frozen(
-            jax.vmap(lambda k: ddpg.init_ddpg(k, pc, env.observation_size).actor_params)(keys),
-            jax.vmap(lambda k: discriminator.init_discriminator(k, dc, env.observation_size))(keys),
-        )
-        shield = reference.shield_policy(defaults.demo_horizon)
-        chunk = recovery.make_recovery_chunk(env, rc, dc, pc, steps, True, None, shield)
-        fn = jax.jit(pipeline.over_runs(chunk, (0, 0, 0, None), axis))
-        args = (frozen, ddpg.Hyper.make(gamma=0.95).stack(seeds), env.params)
-        per_step_updates, n_envs = rc.ddpg.updates_per_step, rc.ddpg.envs_per_seed
+    cfg = PipelineConfig(seeds=seeds, runs_axis=axis, chunk_steps=100)
+    method = methods.get(cfg.method)
+    runs = spec.RunSpec.of(method, cfg)
+    st = method.stage(stage)
+    frozen = {n: jax.vmap(method.stage(n).result)(spec.init(method.stage(n), cfg, runs))
+              for n in st.reads}  # fmt: skip
+    runner = spec.init(st, cfg, runs)
+    fn = spec.chunk_fn(st, cfg, True, axis)
+    level = st.blocks(cfg)[-1].level
+    args = (frozen, runs.hyper, st.env_params(cfg, level))
     t = time.perf_counter()
     compiled = fn.lower(runner, *args).compile()
     compile_s = time.perf_counter() - t
     runner, m = compiled(runner, *args)
     jax.block_until_ready(m)
+    before = int(runner.learner.updates.sum())
     t = time.perf_counter()
     for _ in range(chunks):
         runner, m = compiled(runner, *args)
     jax.block_until_ready(m)
     wall = time.perf_counter() - t
-    env_steps = chunks * steps * n_envs * seeds
-    updates = chunks * steps * per_step_updates * seeds
-    del jnp
+    env_steps = chunks * st.env_steps(cfg) * seeds
+    updates = int(runner.learner.updates.sum()) - before
     return {
         "stage": stage,
         "seeds": seeds,
@@ -143,7 +127,7 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
 
 
 def run_cell(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
-    cmd = [sys.executable, "-m", "msmar_jax.bench_train", stage, str(seeds), str(chunks), axis]
+    cmd = [sys.executable, "-m", "msmar_jax.cli.bench_train", stage, str(seeds), str(chunks), axis]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ.copy())
     return json.loads(out.stdout.strip().splitlines()[-1])
 

@@ -38,7 +38,7 @@ def digest(directory) -> dict[str, str]:
 
 def write_manifest(directory) -> None:
     """Hash every file under `directory` into its manifest (atomically)."""
-    from msmar_jax.run_io import write_text_atomic
+    from msmar_jax.runs.run_io import write_text_atomic
 
     directory = pathlib.Path(directory)
     text = json.dumps({"sha256": digest(directory)}, indent=1, sort_keys=True) + "\n"

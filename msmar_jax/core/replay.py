@@ -1,4 +1,4 @@
-"""Replay in JAX arrays, one buffer per run, and its memory estimate (DESIGN.md §3.5).
+"""Replay in JAX arrays, one buffer per run, and its size in bytes (DESIGN.md §3.5).
 
 A ring buffer that adds a *masked* subset of a batch: the recovery learner stores only
 the transitions its policy took, which flashbax's item buffers (whole-batch adds) do not
@@ -51,12 +51,13 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int):
     return jax.tree.map(lambda buf: buf[idx], state.items)
 
 
-def item_bytes(example) -> int:
-    """Bytes of one stored item (a pytree of unbatched arrays)."""
-    leaves = jax.tree.leaves(example)
-    return sum(math.prod(jnp.shape(a)) * jnp.asarray(a).dtype.itemsize for a in leaves)
+def tree_bytes(tree) -> int:
+    """Bytes of every array (or ShapeDtypeStruct) leaf of a pytree."""
+    return sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
 
 
-def estimate_bytes(runs: int, capacity: int, example) -> int:
-    """Replay memory [bytes] for `runs` buffers of `capacity` items like `example`."""
-    return runs * capacity * item_bytes(example)
+def item_bytes(state: ReplayState) -> int:
+    """Bytes of one stored item of a buffer (or of a stack of buffers [R, capacity, ...])."""
+    runs = state.size.shape  # () for one buffer, (R,) for a stack
+    capacity = jax.tree.leaves(state.items)[0].shape[len(runs)]
+    return tree_bytes(state.items) // (math.prod(runs) * capacity)

@@ -1,26 +1,41 @@
-"""Evaluation (DESIGN.md §3.7): deterministic policies on held-out keys shared by every
-method, per-episode quantities, per-seed aggregates, and means with 95% Student-t CIs
-over seeds (and paired differences between methods)."""
+"""Evaluation (DESIGN.md §3.7): a method's policies on held-out keys shared by every
+method, per-episode quantities, per-run aggregates, and means with 95% Student-t CIs
+over seeds (and paired differences between methods). The switch threshold and every
+other policy value are traced hyper values [R], so one compiled call evaluates many
+thresholds (`evaluate_thresholds`)."""
 
 from __future__ import annotations
+
+import functools
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tqdm
 from flax import struct
 
 import envs
-from msmar_jax import stats, targets
+from envs import reference as scripted
+from msmar_jax.core import stats, targets
+from msmar_jax.core.axis import over_runs
 
-EVAL_STREAM = 0x7E57  # held-out keys: fold_in(PRNGKey(EVAL_STREAM), seed); training never uses it
+EVAL_STREAM = 0x7E57  # held-out keys: fold_in(PRNGKey(EVAL_STREAM), block); training never uses it
+# The held-out key blocks, named once: "test" reports, "validation" is where choices
+# (epsilon, defaults) are made, "probe" is a policy's extra scenario (e.g. stage 1 in
+# `pursuit`).
+STREAMS = {"test": 0, "probe": 1, "validation": 2}
+EVAL_BLOCK = 512  # evaluation episodes per compiled call (counted by msmar_jax.runs.memory)
 METRICS = (
     "success_rate", "safe_rate", "zero_danger_rate", "success_time_s", "crash_rate",
     "reach_avoid_rate", "recovery_fraction",
 )  # fmt: skip
 
 
-def eval_keys(episodes: int, block: int = 0) -> jax.Array:
-    """Held-out reset keys [episodes], identical for every method (paired comparisons)."""
+def eval_keys(episodes: int, stream: str = "test") -> jax.Array:
+    """Held-out reset keys [episodes] of a named stream (`STREAMS`), identical for every
+    method (paired comparisons)."""
+    block = STREAMS[stream]
     return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(EVAL_STREAM), block), episodes)
 
 
@@ -240,3 +255,91 @@ def danger_onsets(rows: dict, d_safe: float, max_lead: int = 20) -> dict:
         .astype(int)
         .tolist(),
     }
+
+
+# ------------------------------------------------------------- a method's policies
+
+
+def _policy_episodes(method, cfg, name: str, env, max_steps: int, params, hyper, keys):
+    act = functools.partial(method.policies[name].act, cfg, params, hyper)
+    return run_episodes(env, env.params, act, keys, max_steps)
+
+
+def evaluate_policy(
+    method, cfg, params: dict, hyper, policy: str, *, episodes: int | None = None,
+    scenario: str | None = None, evader: str | None = None, stream: str = "test",
+    axis: str | None = None,
+) -> list[dict]:  # fmt: skip
+    """Per-run aggregates of `policy` over `episodes` held-out episodes of `stream`
+    (shared by every method and run). `params` {stage: result} and `hyper` (the traced
+    values, e.g. the switch's epsilon) have a leading run axis [R]. Episodes run in
+    blocks of EVAL_BLOCK (memory), each block one compiled call for all runs."""
+    if policy not in method.policies:
+        raise ValueError(f"policy={policy!r} must be one of {', '.join(method.policies)}")
+    env = cfg.eval_env(scenario, evader)
+    keys = eval_keys(episodes or cfg.eval_episodes, stream)
+    needed = {k: params[k] for k in method.policies[policy].stages}
+    one = functools.partial(_policy_episodes, method, cfg, policy, env, int(env.params.max_steps))
+    run = jax.jit(over_runs(one, (0, 0, None), axis or cfg.runs_axis))
+    starts = range(0, keys.shape[0], EVAL_BLOCK)
+    bar = tqdm.tqdm(starts, desc=f"evaluate {policy}", unit="block", file=sys.stderr,
+                    disable=len(starts) < 2, leave=False)  # fmt: skip
+    parts = [jax.device_get(run(needed, hyper, keys[i : i + EVAL_BLOCK])) for i in bar]
+    result = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *parts)
+    runs = jax.tree.leaves(needed)[0].shape[0]
+    dt = float(env.params.dt)
+    return [seed_aggregates(jax.tree.map(lambda a, i=i: a[i], result), dt) for i in range(runs)]
+
+
+def evaluate_thresholds(method, cfg, params: dict, hyper, thresholds, **kw) -> list[list[dict]]:
+    """The method's thresholded policy (`method.threshold`) at every threshold of
+    `thresholds` [T] for each of the R runs of `params`, in ONE compiled call per block
+    of episodes (T x R runs; the threshold is a traced value, so nothing recompiles per
+    threshold). Returns, per threshold, the R runs' aggregates."""
+    policy, part, field = method.threshold
+    t, runs = len(thresholds), jax.tree.leaves(params)[0].shape[0]
+    params, hyper = jax.tree.map(lambda a: jnp.concatenate([a] * t), (params, hyper))
+    eps = jnp.repeat(jnp.asarray(thresholds, jnp.float32), runs)
+    hyper = {**hyper, part: hyper[part].replace(**{field: eps})}
+    per_run = evaluate_policy(method, cfg, params, hyper, policy, **kw)
+    return [per_run[i * runs : (i + 1) * runs] for i in range(t)]
+
+
+def probe(method, cfg, params: dict, hyper, spec, evader: str) -> tuple[list[dict], dict]:
+    """A probe (`base.Probe`): the policy in the probe's scenario against `evader`, per
+    run, and the scripted reference on the same held-out keys (stream "probe")."""
+    learned = evaluate_policy(method, cfg, params, hyper, spec.policy, scenario=spec.scenario,
+                              evader=evader, stream="probe")  # fmt: skip
+    env = cfg.eval_env(spec.scenario, evader)
+    keys = eval_keys(cfg.eval_episodes, "probe")
+    ref = scripted.rollout(env.config, env.params, spec.reference, keys, int(env.params.max_steps))
+    return learned, {
+        "success_rate": float(jnp.mean(ref.success)),
+        "crash_rate": float(jnp.mean(ref.crash)),
+    }
+
+
+def evaluate_run(method, cfg, params: dict, runs) -> dict:
+    """The evaluation of a trained run (evaluation.json): every policy of the method on
+    the test keys, the paired difference, and the probes."""
+    per = {name: evaluate_policy(method, cfg, params, runs.hyper, name) for name in method.policies}
+    out = {
+        "scenario": cfg.eval_scenario, "evader": cfg.eval_evader, "epsilon": cfg.epsilon,
+        "methods": [method_record(p.record, per[name], cfg.eval_episodes)
+                    for name, p in method.policies.items()],
+    }  # fmt: skip
+    if method.paired is not None:
+        a, b = method.paired
+        name = f"{method.policies[a].record}_minus_{method.policies[b].record}"
+        out[name] = paired(per[a], per[b])
+    for spec in method.probes:
+        entry = {}
+        for evader in spec.evaders(cfg):
+            learned, ref = probe(method, cfg, params, runs.hyper, spec, evader)
+            entry[evader] = {
+                spec.label: summarise(learned),
+                "per_seed_success": [s["success_rate"] for s in learned],
+                spec.reference_label: ref,
+            }
+        out[spec.key] = entry
+    return out

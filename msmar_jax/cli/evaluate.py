@@ -9,8 +9,8 @@ import json
 
 from msmar_jax.cli import add_run_options, int_in
 
-BLOCKS = {"test": 0, "validation": 2}
-MAX_EPISODES = 10_000_000  # evaluated in blocks (pipeline.EVAL_BLOCK), with a progress bar
+KEYS = ("test", "validation")  # held-out streams (runs.evaluate.STREAMS) a user may pick
+MAX_EPISODES = 10_000_000  # evaluated in blocks (evaluate.EVAL_BLOCK), with a progress bar
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--keys",
-        choices=sorted(BLOCKS),
+        choices=KEYS,
         default="test",
         help="held-out key stream: test (default) or validation",
     )
@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from msmar_jax import evaluate, memory, pipeline, run_io
+    from msmar_jax import methods
+    from msmar_jax.runs import evaluate, memory, run_io, spec
 
     if args.epsilon is not None and not -1.0 <= args.epsilon <= 1.0:
         raise ValueError(f"--epsilon={args.epsilon} must be in [-1, 1]")
@@ -50,18 +51,20 @@ def run(args) -> int:
     need = memory.evaluation_bytes(cfg, episodes) + memory.tree_bytes(params)
     need += episodes * (8 + cfg.seeds * memory.EPISODE_RESULT_BYTES)
     memory.check({"evaluate": need, "peak": need}, f"evaluating {episodes} episodes")
-    per_seed = pipeline.evaluate_policy(
-        cfg,
-        params,
-        args.policy,
-        epsilon=args.epsilon,
-        episodes=episodes,
-        scenario=args.scenario,
-        evader=args.evader,
-        block=BLOCKS[args.keys],
-    )
-    name = "msmar" if args.policy == "combined" else "pursuit_only"
-    record = evaluate.method_record(name, per_seed, episodes)
+    method = methods.get(cfg.method)
+    if args.policy not in method.policies:
+        raise ValueError(f"--policy={args.policy} must be one of {', '.join(method.policies)} "
+                         f"for method {cfg.method}")  # fmt: skip
+    runs = spec.RunSpec.of(method, cfg)
+    kw = {"episodes": episodes, "scenario": args.scenario, "evader": args.evader,
+          "stream": args.keys}  # fmt: skip
+    thresholded = method.threshold is not None and method.threshold[0] == args.policy
+    if args.epsilon is not None and thresholded:  # other policies have no threshold
+        eps = [args.epsilon]
+        (per_seed,) = evaluate.evaluate_thresholds(method, cfg, params, runs.hyper, eps, **kw)
+    else:
+        per_seed = evaluate.evaluate_policy(method, cfg, params, runs.hyper, args.policy, **kw)
+    record = evaluate.method_record(method.policies[args.policy].record, per_seed, episodes)
     if args.json:
         print(json.dumps(run_io.json_safe(evaluate.schema_record(record)), allow_nan=False))
     else:

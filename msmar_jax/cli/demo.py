@@ -167,7 +167,7 @@ def _draw_trace(row: Row, result, index: int, title: str, path: pathlib.Path) ->
     import jax
 
     from envs import reference
-    from msmar_jax.plotting import EpisodeTrace, ObstacleSet, env_limits, plot_episode
+    from msmar_jax.cli.plotting import EpisodeTrace, ObstacleSet, env_limits, plot_episode
 
     cfg, params = _env(row)
     trace = result.trace
@@ -268,7 +268,7 @@ def run(args: argparse.Namespace) -> int:
         "trajectory": trajectory,
         "wall_s": round(elapsed, 1),
     }
-    from msmar_jax.run_io import write_json_atomic
+    from msmar_jax.runs.run_io import write_json_atomic
 
     write_json_atomic(out / "demo.json", payload)
     print(f"wrote {out / 'demo.json'} and {picture} ({elapsed:.0f} s)", flush=True)

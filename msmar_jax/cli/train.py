@@ -58,7 +58,7 @@ def _config_given(args) -> bool:
 
 
 def resolve_config(args):
-    from msmar_jax import config
+    from msmar_jax.runs import config
 
     sets = list(args.set)
     if args.method is not None:
@@ -70,9 +70,10 @@ def resolve_config(args):
 
 
 def check_memory(cfg, available: int | None = None) -> dict[str, int]:
-    """Every buffer of the run estimated before anything is allocated (msmar_jax.memory);
-    a run that would not fit is refused (DESIGN.md §6), saying how much it needs."""
-    from msmar_jax import memory
+    """Every buffer of the run estimated before anything is allocated
+    (msmar_jax.runs.memory); a run that would not fit is refused (DESIGN.md §6), saying
+    how much it needs."""
+    from msmar_jax.runs import memory
 
     need = memory.estimate(cfg)
     memory.check(need, f"this run ({cfg.seeds} seeds)", available)
@@ -80,7 +81,7 @@ def check_memory(cfg, available: int | None = None) -> dict[str, int]:
 
 
 def run(args) -> int:
-    from msmar_jax import config, evaluate, memory, run_io, trainer
+    from msmar_jax.runs import config, evaluate, memory, run_io, trainer
 
     out = args.out
     if args.resume:
@@ -96,16 +97,17 @@ def run(args) -> int:
     else:
         cfg = resolve_config(args)
     need = check_memory(cfg)
-    n_tasks = len(trainer.plan(cfg))
     with run_io.RunLock(out):  # one writer per run directory, before any output
+        t = trainer.Trainer(cfg, out, progress=not args.quiet)
+        n_tasks = len(t.tasks)
         print(
             f"msmar train: {cfg.method}, {cfg.seeds} seeds, {n_tasks} tasks, memory "
             f"{memory.gib(need['peak'])} (largest stage) -> {out}",
             file=sys.stderr,
             flush=True,
         )
-        t = trainer.Trainer(cfg, out, progress=not args.quiet)
         result = t.run(resume=args.resume, from_run=args.from_run, lock=False)
-    print(evaluate.format_table(result["methods"], result.get("msmar_minus_pursuit_only")))
+    paired = next((v for k, v in result.items() if "_minus_" in k), None)
+    print(evaluate.format_table(result["methods"], paired))
     print(f"wrote {out / 'evaluation.json'}")
     return 0

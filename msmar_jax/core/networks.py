@@ -1,34 +1,49 @@
-"""Obstacle encoders (DESIGN §3.2): padded obstacle slots -> one feature vector.
+"""Networks (Flax linen): the one MLP, the obstacle encoders (DESIGN.md §3.2), and the
+actor, critic and observation torso built from them.
 
-Every encoder is a Flax linen module called as ``encoder(obstacles, mask)`` with
-obstacles [..., N, F] (float features, nearest first) and mask [..., N] (bool or
-0/1 float; True/1 = a real obstacle), and returns z [..., out] (float32). Padded
-slots are zeroed before any computation, so nothing written into them changes
-z or any gradient (gradients into padded inputs are exactly 0). Leading axes are
-batch axes; ``jax.vmap`` works too.
+A network reads the flat env observation; without an obstacle encoder it sees only the
+ego block (the pursuit policy), with one it sees [ego, z] where z encodes the obstacle
+slots. Every encoder is called as ``encoder(obstacles, mask)`` with obstacles [..., N, F]
+(float features, nearest first) and mask [..., N] (bool or 0/1 float; True/1 = a real
+obstacle), and returns z [..., out] (float32). Padded slots are zeroed before any
+computation, so nothing written into them changes z or any gradient (gradients into
+padded inputs are exactly 0). Leading axes are batch axes; ``jax.vmap`` works too.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-__all__ = [
-    "ENCODER_KINDS",
-    "AttentionEncoder",
-    "LSTMEncoder",
-    "MLPEncoder",
-    "RNNEncoder",
-    "make_encoder",
-]
+from envs.observation import EGO_SIZE, OBSTACLE_FEATURES
 
 ENCODER_KINDS = ("attention", "lstm", "mlp", "rnn")
 
 Activation = Callable[[jax.Array], jax.Array]
+
+
+class MLP(nn.Module):
+    """Dense layers of widths `features` with `activation` between them (none after the
+    last). Layers are named Dense_0, Dense_1, ... (flax's own names), or, with
+    `named_layers`, hidden_0, hidden_1, ... and out (the obstacle encoders' layout)."""
+
+    features: Sequence[int]
+    activation: Activation = nn.relu
+    named_layers: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        last = len(self.features) - 1
+        for i, width in enumerate(self.features):
+            name = (f"hidden_{i}" if i < last else "out") if self.named_layers else None
+            x = nn.Dense(width, name=name)(x)
+            if i < last:
+                x = self.activation(x)
+        return x
 
 
 def _check_and_clean(obstacles, mask) -> tuple[jax.Array, jax.Array]:
@@ -40,20 +55,6 @@ def _check_and_clean(obstacles, mask) -> tuple[jax.Array, jax.Array]:
     chex.assert_shape(mask, obstacles.shape[:-1])
     # where (not multiply) so NaN/inf junk in padding cannot leak into values or grads.
     return jnp.where(mask[..., None], obstacles, 0.0), mask
-
-
-class MLP(nn.Module):
-    """Dense layers hidden..., activated, then a linear Dense(out): [..., D] -> [..., out]."""
-
-    hidden: tuple[int, ...]
-    out: int
-    activation: Activation = nn.relu
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        for i, width in enumerate(self.hidden):
-            x = self.activation(nn.Dense(width, name=f"hidden_{i}")(x))
-        return nn.Dense(self.out, name="out")(x)
 
 
 class AttentionEncoder(nn.Module):
@@ -71,7 +72,9 @@ class AttentionEncoder(nn.Module):
     @nn.compact
     def __call__(self, obstacles, mask) -> jax.Array:
         x, mask = _check_and_clean(obstacles, mask)
-        h = MLP(self.hidden, self.out, self.activation, name="slot_mlp")(x)  # [..., N, out]
+        h = MLP((*self.hidden, self.out), self.activation, named_layers=True, name="slot_mlp")(
+            x
+        )  # [..., N, out]
         query = self.param("query", nn.initializers.normal(stddev=self.out**-0.5), (self.out,))
         e = h @ query  # [..., N]
         any_valid = mask.any(axis=-1, keepdims=True)
@@ -103,7 +106,7 @@ class MLPEncoder(nn.Module):
         x, mask = _check_and_clean(obstacles, mask)
         flat = x.reshape(x.shape[:-2] + (x.shape[-2] * x.shape[-1],))
         inp = jnp.concatenate([flat, mask.astype(jnp.float32)], axis=-1)
-        z = MLP(self.hidden, self.out, self.activation, name="mlp")(inp)
+        z = MLP((*self.hidden, self.out), self.activation, named_layers=True, name="mlp")(inp)
         chex.assert_shape(z, mask.shape[:-1] + (self.out,))
         return z
 
@@ -139,7 +142,7 @@ def _recurrent_encode(module: nn.Module, obstacles, mask, cell: str) -> jax.Arra
     x, mask = _check_and_clean(obstacles, mask)
     if module.hidden:
         x = module.activation(
-            MLP(module.hidden[:-1], module.hidden[-1], module.activation, name="slot_mlp")(x)
+            MLP(module.hidden, module.activation, named_layers=True, name="slot_mlp")(x)
         )
     zeros = jnp.zeros(mask.shape[:-1] + (module.out,), dtype=jnp.float32)
     carry = (zeros, zeros) if cell == "lstm" else zeros
@@ -196,3 +199,51 @@ def make_encoder(
     if kind not in _ENCODERS:
         raise ValueError(f"unknown encoder kind {kind!r}; allowed: {', '.join(ENCODER_KINDS)}")
     return _ENCODERS[kind](hidden=tuple(hidden), out=out, activation=activation)
+
+
+class ObsTorso(nn.Module):
+    """Features of a flat observation [..., OBS]: ego [..., E], or [ego, z] with an
+    obstacle encoder over the max_obstacles slots."""
+
+    max_obstacles: int
+    encoder: str | None = None
+    encoder_hidden: Sequence[int] = (64,)
+    encoder_out: int = 64
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        ego = obs[..., :EGO_SIZE]
+        if self.encoder is None:
+            return ego
+        n, f = self.max_obstacles, OBSTACLE_FEATURES
+        obstacles = obs[..., EGO_SIZE : EGO_SIZE + n * f].reshape(obs.shape[:-1] + (n, f))
+        mask = obs[..., EGO_SIZE + n * f : EGO_SIZE + n * f + n]
+        enc = make_encoder(self.encoder, hidden=tuple(self.encoder_hidden), out=self.encoder_out)
+        return jnp.concatenate([ego, enc(obstacles, mask)], axis=-1)
+
+
+class Actor(nn.Module):
+    """Deterministic policy: obs [..., OBS] -> action [..., 3] in (-1, 1) (tanh)."""
+
+    hidden: Sequence[int]
+    action_size: int
+    max_obstacles: int
+    encoder: str | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = ObsTorso(self.max_obstacles, self.encoder)(obs)
+        return jnp.tanh(MLP((*self.hidden, self.action_size))(x))
+
+
+class Critic(nn.Module):
+    """Q(s, a): obs [..., OBS], action [..., 3] -> [...]."""
+
+    hidden: Sequence[int]
+    max_obstacles: int
+    encoder: str | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = ObsTorso(self.max_obstacles, self.encoder)(obs)
+        return MLP((*self.hidden, 1))(jnp.concatenate([x, action], axis=-1))[..., 0]

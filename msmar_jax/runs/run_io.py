@@ -1,11 +1,12 @@
 """Run directories: atomic result files, the resolved config, the final params, and
 loading a run back as a policy (DESIGN.md §4 Python API).
 
-A run directory holds `config.toml` (the resolved `PipelineConfig`), an orbax checkpoint
-`params/` with the pursuit actor, discriminator and recovery actor params of every seed
-(leading seed axis), `checkpoints/` (the trainer's), `metrics.jsonl`, `metrics.csv`,
+A run directory holds `config.toml` (the resolved config of its method), an orbax
+checkpoint `params/` with the result of every stage of every seed ({stage: params},
+leading seed axis; for MSMAR the pursuit actor, discriminator and recovery actor),
+`checkpoints/` (the trainer's), `metrics.jsonl`, `metrics.csv`,
 `tb/` and `evaluation.json`. `load_run` restores `params/` against an abstract target
-built from the config (`jax.eval_shape` of the initialisers), so a checkpoint that does
+built from the config (`jax.eval_shape` of the stages' initialisers), so a checkpoint that does
 not match the config is an error naming the directory.
 """
 
@@ -27,7 +28,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 import envs
-from msmar_jax import config, ddpg, discriminator, integrity, pipeline, recovery
+from msmar_jax import methods
+from msmar_jax.runs import config, integrity, spec
 
 CONFIG_FILE = "config.toml"
 PARAMS_DIR = "params"
@@ -125,47 +127,37 @@ def write_json_atomic(path, obj) -> None:
     write_text_atomic(path, json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
 
 
-def save_config(run_dir, cfg: pipeline.PipelineConfig) -> None:
+def save_config(run_dir, cfg) -> None:
     write_text_atomic(pathlib.Path(run_dir) / CONFIG_FILE, config.dumps(cfg))
 
 
 def save_params(run_dir, params: dict) -> None:
-    """params {pursuit, disc, recovery} [S, ...] as the orbax checkpoint `params/`, with
-    its content-hash manifest."""
+    """params {stage: result} [S, ...] as the orbax checkpoint `params/`, with its
+    content-hash manifest."""
     path = pathlib.Path(run_dir).resolve() / PARAMS_DIR
     with ocp.StandardCheckpointer() as ckpt:
         ckpt.save(path, params, force=True)
     integrity.write_manifest(path)
 
 
-def save_run(run_dir, cfg: pipeline.PipelineConfig, params: dict) -> None:
+def save_run(run_dir, cfg, params: dict) -> None:
     """config.toml (atomically) and the params checkpoint."""
     pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
     save_config(run_dir, cfg)
     save_params(run_dir, params)
 
 
-def load_config(run_dir) -> pipeline.PipelineConfig:
+def load_config(run_dir):
     path = pathlib.Path(run_dir) / CONFIG_FILE
     if not path.exists():
         raise ValueError(f"{path}: not found ({run_dir} is not a run directory)")
     return config.load(path)
 
 
-def abstract_params(cfg: pipeline.PipelineConfig):
-    """Shapes of {pursuit, disc, recovery} params with a leading seed axis."""
-    obs_size = cfg.train_env().observation_size
-
-    def init(key):
-        k1, k2, k3 = jax.random.split(key, 3)
-        return {
-            "pursuit": ddpg.init_ddpg(k1, cfg.pursuit, envs.EGO_SIZE).actor_params,
-            "disc": discriminator.init_discriminator(k2, cfg.disc, obs_size),
-            "recovery": ddpg.init_ddpg(k3, cfg.recovery.ddpg, obs_size).actor_params,
-        }
-
-    keys = jax.random.split(jax.random.PRNGKey(0), cfg.seeds)
-    return jax.eval_shape(jax.vmap(init), keys)
+def abstract_params(cfg):
+    """Shapes of {stage: result} with a leading seed axis (what `params/` holds)."""
+    method = methods.get(cfg.method)
+    return {st.name: spec.abstract_result(st, cfg, cfg.seeds) for st in method.stages}
 
 
 def load_run(run_dir):
@@ -208,26 +200,29 @@ def _first_mismatch(saved, target) -> str | None:
 
 
 def load_policy(run_dir, seed: int = 0, policy: str = "combined"):
-    """`policy(obs [..., OBS]) -> action [..., 3]` of one seed of a saved run: "combined"
-    (MSMAR: the recovery policy acts when the switch fires) or "pursuit".
+    """`policy(obs [..., OBS]) -> action [..., 3]` of one seed of a saved run, one of its
+    method's policies (MSMAR: "combined", the recovery policy acts when the switch
+    fires, or "pursuit"), the same function the trainer's evaluation acts with.
     `obs` is the flat observation of an env with the run's max_obstacles; the switch uses
-    g recomputed from the observation's ego altitude and nearest obstacle distance.
+    g recomputed from the observation (the ego altitude and nearest obstacle distance).
     Checked at the boundary: `seed` an int in [0, seeds), the observation's last axis of
     length OBS (ValueError otherwise, also under jit), and, when called on concrete
     arrays, every entry finite (a NaN observation is refused rather than answered with
     a NaN action; inside a caller's jit that check cannot run)."""
-    if policy not in pipeline.POLICIES:
-        raise ValueError(f"policy={policy!r} must be one of {', '.join(pipeline.POLICIES)}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ValueError(f"seed={seed!r} must be an integer")
     cfg, params = load_run(run_dir)
+    method = methods.get(cfg.method)
+    if policy not in method.policies:
+        raise ValueError(f"policy={policy!r} must be one of {', '.join(method.policies)}")
     if not 0 <= seed < cfg.seeds:
         raise ValueError(f"seed={seed} must be in [0, {cfg.seeds - 1}] for {run_dir}")
     one = jax.tree.map(lambda a: a[int(seed)], params)
+    hyper = method.hyper(cfg)
     env = cfg.train_env()
     size = env.observation_size
-    act = jax.jit(functools.partial(_policy_action, cfg, policy, env.config.max_obstacles,
-                                    env.params))  # fmt: skip
+    act = jax.jit(functools.partial(_policy_action, method.policies[policy].act, cfg,
+                                    env.config.max_obstacles, env.params))  # fmt: skip
 
     def checked(obs):
         if not hasattr(obs, "shape") or not hasattr(obs, "dtype"):
@@ -241,23 +236,22 @@ def load_policy(run_dir, seed: int = 0, policy: str = "combined"):
             concrete = None
         if concrete is not None and not np.all(np.isfinite(concrete)):
             raise ValueError("obs has non-finite entries (NaN or inf); no action for it")
-        return act(one, obs)
+        return act(one, hyper, obs)
 
     return checked
 
 
-def _policy_action(cfg, policy: str, max_obstacles: int, env_params, one: dict, obs):
-    """The action of one seed's params {pursuit, disc, recovery} for observations."""
-    p_actor, r_actor = cfg.pursuit.actor(), cfg.recovery.ddpg.actor()
-    a_p = p_actor.apply(one["pursuit"], obs)
-    if policy == "pursuit":
-        return a_p
+def _policy_action(act, cfg, max_obstacles: int, env_params, one: dict, hyper, obs):
+    """The action of one seed's params {stage: result} for observations, g recomputed
+    from them."""
+    g = observed_g(obs, max_obstacles, env_params)
+    return act(cfg, one, hyper, obs, g)[0]
+
+
+def observed_g(obs, max_obstacles: int, env_params: envs.EnvParams):
+    """g(s) [...] recomputed from the flat observation: the ego altitude feature and the
+    nearest filled obstacle slot's surface distance (envs.observation's layout)."""
     ego, obstacles, mask = envs.split_observation(obs, max_obstacles)
     z = ego[..., 20] * 5500.0 + 6500.0
     d = jnp.where(mask > 0, obstacles[..., 3] * env_params.d_safe, 1e9)
-    g = envs.failure_margin(z, jnp.min(d, axis=-1), env_params)
-    frozen = recovery.Frozen(one["pursuit"], one["disc"])
-    _, a_r, switch = recovery.combined_action(
-        p_actor, r_actor, cfg.disc, frozen, one["recovery"], obs, g, cfg.epsilon
-    )
-    return jnp.where(switch[..., None], a_r, a_p)
+    return envs.failure_margin(z, jnp.min(d, axis=-1), env_params)

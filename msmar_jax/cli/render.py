@@ -6,6 +6,7 @@ risk over time beneath it. Episode K is episode K of `msmar evaluate`'s test key
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import pathlib
 
@@ -45,7 +46,9 @@ def run(args) -> int:
     import jax
     import jax.numpy as jnp
 
-    from msmar_jax import discriminator, evaluate, pipeline, plotting, run_io
+    from msmar_jax import methods
+    from msmar_jax.cli import plotting
+    from msmar_jax.runs import evaluate, run_io
 
     out = run_io.check_output_file(args.out or args.run_dir / "render.png")
     cfg, params = run_io.load_run(args.run_dir)
@@ -57,9 +60,12 @@ def run(args) -> int:
             f"(the run's eval_episodes)"
         )
     one = jax.tree.map(lambda a: a[args.seed], params)
+    method = methods.get(cfg.method)
+    policy = method.policies[method.threshold[0]]  # the switching agent
+    hyper = method.hyper(cfg)
     env = cfg.eval_env(args.scenario, args.evader)
-    keys = evaluate.eval_keys(cfg.eval_episodes, 0)
-    act = pipeline.policy_fn(cfg, "combined", one, cfg.epsilon)
+    keys = evaluate.eval_keys(cfg.eval_episodes, "test")
+    act = functools.partial(policy.act, cfg, one, hyper)
     episode = args.episode
     if episode is None:
         max_steps = int(env.params.max_steps)
@@ -68,7 +74,7 @@ def run(args) -> int:
 
     def act_risk(obs, g):
         action, rec = act(obs, g)
-        return action, rec, discriminator.risk(cfg.disc, one["disc"], obs, g)
+        return action, rec, policy.score(cfg, one, obs, g)
 
     trace = evaluate.trace_episode(
         env, env.params, act_risk, keys[episode], int(env.params.max_steps)

@@ -1,5 +1,6 @@
 """Typed TOML configs (DESIGN.md §4): a file's tables map onto the frozen dataclasses of
-`pipeline.PipelineConfig` (nested dataclasses are nested tables), a `[profiles.NAME]`
+its method's config (`method = "msmar"`: `methods.msmar.config.PipelineConfig`; nested
+dataclasses are nested tables), a `[profiles.NAME]`
 table holds overrides merged over the file's values, and `--set a.b=c` overrides any key
 last. Unknown keys are errors with a did-you-mean; values are type-checked here and
 range-checked by the dataclasses' `__post_init__`. Every error is a `ConfigError`: one
@@ -22,8 +23,8 @@ import typing
 
 import tomli_w
 
-from msmar_jax.checks import show
-from msmar_jax.pipeline import PipelineConfig
+from msmar_jax import methods
+from msmar_jax.core.checks import show
 
 PROFILES_KEY = "profiles"
 NONE = "none"
@@ -155,7 +156,7 @@ def to_dict(obj) -> dict:
     return out
 
 
-def dumps(cfg: PipelineConfig) -> str:
+def dumps(cfg) -> str:
     """The resolved config as TOML (what a run directory's config.toml holds)."""
     return tomli_w.dumps(to_dict(cfg))
 
@@ -238,15 +239,37 @@ def profiles(path) -> list[str]:
     return sorted(_profiles(read_toml(path), str(path)))
 
 
-def resolve(data: dict, source: str, profile: str | None = None, sets=()) -> PipelineConfig:
-    """PipelineConfig from a TOML table, a profile of it and --set overrides. Every
+def _method(data: dict, source: str):
+    """The Method of the table's `method` (default "msmar")."""
+    name = data.get("method", "msmar")
+    try:
+        return methods.get(name)
+    except ValueError:
+        raise ConfigError(f"{source}: method={show(name)} must be one of "
+                          f"{', '.join(methods.NAMES)}") from None  # fmt: skip
+
+
+def _config_class(data: dict, source: str):
+    return _method(data, source).config
+
+
+def _migrate(data: dict, source: str) -> dict:
+    """A table of an earlier version read as today's (the method's own `migrate`)."""
+    method = _method(data, source)
+    return method.migrate(data) if method.migrate is not None else data
+
+
+def resolve(data: dict, source: str, profile: str | None = None, sets=()):
+    """The method's config from a TOML table, a profile of it and --set overrides. Every
     profile of the table must resolve, not only the one selected."""
     _check_depth(data, source)
-    data = dict(data)
+    data = _migrate(dict(data), source)
     table = _profiles(data, source)
     data.pop(PROFILES_KEY, None)
     for name in table:
-        from_dict(PipelineConfig, _merge(data, table[name]), f"{source} [profiles.{_name(name)}]")
+        where = f"{source} [profiles.{_name(name)}]"
+        merged = _merge(data, table[name])
+        from_dict(_config_class(merged, where), merged, where)
     if profile is not None:
         if profile not in table:
             names = sorted(table)
@@ -259,15 +282,15 @@ def resolve(data: dict, source: str, profile: str | None = None, sets=()) -> Pip
         parts, value = parse_set(text)
         data = _apply_set(data, parts, value, text)
     where = source if not sets else f"{source} (with --set)"
-    return from_dict(PipelineConfig, data, where)
+    return from_dict(_config_class(data, where), data, where)
 
 
-def load(path, profile: str | None = None, sets=()) -> PipelineConfig:
+def load(path, profile: str | None = None, sets=()):
     """The config of a TOML file, one of its profiles, and --set overrides."""
     return resolve(read_toml(path), str(path), profile, sets)
 
 
-def diff(a: PipelineConfig, b: PipelineConfig) -> list[str]:
+def diff(a, b) -> list[str]:
     """Dotted keys whose values differ between two configs."""
 
     def flat(d, prefix=""):

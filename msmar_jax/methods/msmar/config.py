@@ -1,0 +1,147 @@
+"""MSMAR's config (DESIGN.md §3.5, §4): the three stages, their budgets, the switch and
+the evaluation, for many seeds at once. experiments/configs/msmar.toml is this dataclass
+as TOML (`msmar_jax.runs.config`)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import envs
+from msmar_jax.core import checks, ddpg
+from msmar_jax.methods.msmar import discriminator, recovery
+
+METHODS = ("msmar",)  # the baselines of DESIGN.md §3.6 are not implemented yet
+PURSUIT_DEMOS = ("lead", "random")
+RUNS_AXES = ("map", "vmap")
+RECOVERY_DEMOS = ("shield", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class SwitchConfig:
+    """The combined agent's switch (paper eq. 20): the recovery policy acts when
+    max(g(s), max_k D_k(s)) > epsilon. Traced: a sweep or `evaluate` may vary it per run
+    without recompiling."""
+
+    epsilon: float = -0.1
+
+    def __post_init__(self):
+        checks.in_range(self, "epsilon", -1.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """One training run of every seed: the three stages, their budgets and the evaluation.
+    Budgets are chunks of `chunk_steps` scan steps of all envs of a run (env steps per
+    chunk = chunk_steps x envs_per_seed). Defaults are the 'full' profile of
+    experiments/configs/msmar.toml.
+
+    Departures from DESIGN.md, all switchable: the stage-1 warm-up fills the replay with
+    the scripted lead pursuit's actions plus noise (`pursuit_demo="lead"`), and the
+    stage-3 warm-up with the look-ahead shield's (`recovery_demo="shield"`, look-ahead
+    `demo_horizon` steps); the spec's uniform random warm-up is `"random"`. The recovery
+    actor's loss adds a behaviour-cloning term toward that shield's action at each
+    stored state (`recovery.bc_weight`; 0 is the spec's DDPG loss). The shield needs the
+    game state, so it is queried in training only; the learned actor acts alone at test
+    time. Both scripted pursuers are also the references the learned policies are
+    compared with.
+
+    Bounds (`checks`): seeds <= 4096; chunk_steps <= 100_000; the chunk counts and
+    checkpoint_every <= 100_000; eval_episodes <= 65_536; demo_horizon <= 1024; levels
+    and eval_pursuit_evaders hold at most 64 entries."""
+
+    method: str = "msmar"
+    seeds: int = 8
+    # How the seeds share a compiled call: "map" runs them one after another inside it
+    # (lax.map), so a seed's numbers are bitwise those it gets alone, whatever the number
+    # of seeds; "vmap" vectorises across seeds (faster where batching pays: a GPU, many
+    # cores), but XLA's CPU reductions then depend on the number of seeds (DESIGN.md §6).
+    runs_axis: str = "map"
+    chunk_steps: int = 250
+    checkpoint_every: int = 10  # chunks between checkpoints (stage ends always save)
+    pursuit_evader: str = "flee"
+    pursuit: ddpg.DDPGConfig = ddpg.DDPGConfig(max_obstacles=0, envs_per_seed=8, updates_per_step=4)
+    pursuit_hyper: ddpg.HyperConfig = ddpg.HyperConfig()
+    pursuit_warmup_chunks: int = 3
+    pursuit_demo: str = "lead"  # warm-up actions: scripted lead pursuit + noise, or "random"
+    pursuit_chunks: int = 130
+    train_scenario: str = "mixed"
+    levels: tuple[int, ...] = (0, 1, 2, 3)
+    disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=15)
+    recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(crash_penalty=-50.0, bc_weight=0.4)
+    recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(actor_lr=1e-4, gamma=0.95)
+    switch: SwitchConfig = SwitchConfig()
+    recovery_warmup_chunks: int = 4
+    recovery_demo: str = "shield"  # warm-up recovery actions: "shield" + noise, or "random"
+    demo_horizon: int = 8  # look-ahead steps of the shield that demonstrates (warm-up, bc)
+    recovery_chunks_per_level: int = 20
+    eval_scenario: str = "spheres_paper"
+    eval_evader: str = "flee"
+    eval_episodes: int = 512
+    eval_pursuit_evaders: tuple[str, ...] = ("straight", "flee", "advantage")
+
+    def __post_init__(self):
+        checks.one_of(self, "method", METHODS)
+        checks.one_of(self, "runs_axis", RUNS_AXES)
+        checks.one_of(self, "pursuit_demo", PURSUIT_DEMOS)
+        checks.one_of(self, "recovery_demo", RECOVERY_DEMOS)
+        checks.int_in(self, 1, checks.SEEDS, "seeds")
+        checks.int_in(self, 1, checks.STEPS, "chunk_steps")
+        checks.int_in(self, 1, checks.CHUNKS, "checkpoint_every")
+        checks.int_in(self, 1, checks.CHUNKS, "pursuit_warmup_chunks", "recovery_warmup_chunks")
+        checks.int_in(self, 0, checks.CHUNKS, "pursuit_chunks", "recovery_chunks_per_level")
+        checks.int_in(self, 1, checks.ENVS, "eval_episodes")
+        checks.int_in(self, 1, checks.HORIZON, "demo_horizon")
+        checks.one_of(self, "pursuit_evader", envs.EVADERS)
+        checks.one_of(self, "eval_evader", envs.EVADERS)
+        checks.one_of(self, "eval_scenario", envs.SCENARIOS)
+        checks.one_of(self, "train_scenario", tuple(s for s in envs.SCENARIOS if s != "pursuit"))
+        if len(self.eval_pursuit_evaders) > checks.LISTS:
+            raise ValueError(f"eval_pursuit_evaders must have at most {checks.LISTS} entries")
+        for e in self.eval_pursuit_evaders:
+            if e not in envs.EVADERS:
+                raise ValueError(
+                    f"eval_pursuit_evaders: {checks.show(e)} must be one of {envs.EVADERS}"
+                )
+        checks.int_in(self, 0, len(envs.CURRICULUM) - 1, "levels", max_len=checks.LISTS)
+        if self.pursuit.max_obstacles != 0 or self.pursuit.encoder is not None:
+            raise ValueError("pursuit.max_obstacles must be 0 and pursuit.encoder none "
+                             "(the pursuit policy sees the ego features only)")  # fmt: skip
+        if self.disc.max_obstacles != self.recovery.ddpg.max_obstacles:
+            raise ValueError(
+                f"disc.max_obstacles={self.disc.max_obstacles} must equal "
+                f"recovery.ddpg.max_obstacles={self.recovery.ddpg.max_obstacles} (one env)"
+            )
+
+    @property
+    def epsilon(self) -> float:
+        return self.switch.epsilon
+
+    def pursuit_env(self) -> envs.PursuitEnv:
+        return envs.make("pursuit", evader=self.pursuit_evader, max_obstacles=0)
+
+    def train_env(self) -> envs.PursuitEnv:
+        return envs.make(self.train_scenario, evader=self.eval_evader,
+                         max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
+
+    def eval_env(self, scenario: str | None = None, evader: str | None = None):
+        """The evaluation env (obstacle slots as in training, also where none are active,
+        so every policy reads the same observation layout)."""
+        return envs.make(scenario or self.eval_scenario, evader=evader or self.eval_evader,
+                         max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
+
+
+def migrate(data: dict) -> dict:
+    """Tables written before the switch owned epsilon (run directories of earlier
+    versions, where every learner's hyper table had one) read as today's: the recovery
+    learner's `recovery_hyper.epsilon` is `switch.epsilon`; the pursuit learner's, which
+    nothing read, is dropped."""
+    if "switch" in data:
+        return data
+    data = dict(data)
+    for key in ("pursuit_hyper", "recovery_hyper"):
+        if isinstance(data.get(key), dict) and "epsilon" in data[key]:
+            data[key] = dict(data[key])
+            eps = data[key].pop("epsilon")
+            if key == "recovery_hyper":
+                data["switch"] = {"epsilon": eps}
+    return data

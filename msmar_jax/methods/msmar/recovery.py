@@ -1,0 +1,194 @@
+"""Stage 3 of MSMAR: the recovery policy inside the combined switching agent (DESIGN.md
+§3.4, paper eq. 20), chunks of the generic rollout (`core.rollout`).
+
+The frozen pursuit policy acts while the switch is off; when max(g(s), max_k D_k(s)) >
+epsilon the recovery policy acts, and only those transitions go to its replay, with
+reward -C(s') (C = g, or g_clamped) plus the crash penalty, and its own discount (0.95).
+Its critic bootstraps with Q'(s', pi_rec(s')) even where control hands back at s'.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State as EnvState
+from flax import struct
+
+import envs
+from envs import reference
+from msmar_jax.core import checks, ddpg, rollout
+from msmar_jax.methods.base import Block
+from msmar_jax.methods.msmar import switch
+
+COSTS = ("g", "g_clamped")
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoveryConfig:
+    """Recovery settings: the learner's shapes (`ddpg`) and the cost are static; the
+    crash penalty, closing weight and bc weight are traced (`RecoveryHyper`). Whether the
+    behaviour-cloning term exists at all is static: `uses_bc` (bc_weight > 0)."""
+
+    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
+    cost: str = "g"
+    crash_penalty: float = -20.0
+    # Departure from DESIGN.md §3.4 when > 0: reward += closing_weight (R - R') / 1000 m,
+    # the range closed in the step, so that escapes keep the evader in front.
+    closing_weight: float = 0.0
+    # Departure from DESIGN.md §3.4 when > 0: the actor loss adds a behaviour-cloning term
+    # toward the scripted look-ahead shield's action at each stored state (ddpg.actor_loss;
+    # the shield is queried in training only, the learned actor acts alone at test time).
+    bc_weight: float = 0.0
+
+    def __post_init__(self):
+        checks.one_of(self, "cost", COSTS)
+        checks.in_range(self, "crash_penalty", -1e6, 0.0)
+        checks.in_range(self, "closing_weight", 0.0, 1e3)
+        checks.in_range(self, "bc_weight", 0.0, 1e3)
+
+    @property
+    def uses_bc(self) -> bool:
+        """The static branch: demo actions are stored and the bc term is in the loss."""
+        return self.bc_weight > 0.0
+
+
+@struct.dataclass
+class RecoveryHyper:
+    """The recovery stage's traced values: its DDPG learner's, the reward's crash
+    penalty and closing weight, and the behaviour-cloning weight."""
+
+    ddpg: ddpg.Hyper
+    crash_penalty: jax.Array
+    closing_weight: jax.Array
+    bc_weight: jax.Array
+
+    @staticmethod
+    def of(cfg) -> RecoveryHyper:
+        f, r = jnp.float32, cfg.recovery
+        return RecoveryHyper(cfg.recovery_hyper.make(), f(r.crash_penalty),
+                             f(r.closing_weight), f(r.bc_weight))  # fmt: skip
+
+
+def recovery_transition(
+    cfg: RecoveryConfig, hyper: RecoveryHyper, state: EnvState, action, stepped: EnvState,
+    demo_action=None,
+) -> ddpg.Transition:  # fmt: skip
+    """The transition state -> stepped with the recovery reward -C(s') + crash penalty (+
+    the closing term); `demo_action`: the demonstrator's action at state (bc only)."""
+    cost = stepped.metrics["g"]
+    if cfg.cost == "g_clamped":
+        cost = jnp.maximum(cost, 0.0)
+    reward = -cost + hyper.crash_penalty * stepped.metrics["crash"]
+    closed = (state.metrics["range"] - stepped.metrics["range"]) / 1000.0
+    reward = reward + hyper.closing_weight * closed
+    return ddpg.Transition(
+        obs=state.obs, action=action, reward=reward, next_obs=stepped.obs,
+        terminated=stepped.info["terminated"],
+        demo_action=demo_action if cfg.uses_bc else None,
+    )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """Static parts of a stage-3 step: the whole config, the warm-up demonstrator and the
+    demonstrator whose actions the bc term clones (both None when unused)."""
+
+    cfg: object
+    demo: object
+    bc: object
+
+
+def act(spec, runner, frozen: dict, hyper: dict, env_params, key):
+    """The switch decides per env: the frozen pursuit policy, or the recovery policy with
+    exploration noise (warm-up: the demonstrator's actions or uniform random). Only the
+    switched transitions are stored."""
+    cfg = spec.options.cfg
+    obs, g = runner.env_state.obs, runner.env_state.metrics["g"]
+    params = {**frozen, "recovery": runner.learner.actor_params}
+    a_p, a_r, switched = switch.heads(cfg, params, hyper["switch"].epsilon, obs, g)
+    noise = hyper["recovery"].ddpg.noise_std
+    if spec.learn:
+        a_r = ddpg.explore(key, a_r, noise)
+    else:
+        a_r = rollout.warmup_actions(spec.env, env_params, runner.env_state, key, noise,
+                                     spec.options.demo)  # fmt: skip
+    action = jnp.where(switched[:, None], a_r, a_p)
+    return action, switched, {"switch_fraction": jnp.mean(switched)}
+
+
+def make_transition(spec, hyper: dict, env_params, state, action, stepped):
+    cfg, bc = spec.options.cfg, spec.options.bc
+    demo = None
+    if cfg.recovery.uses_bc:
+        demo = jax.vmap(functools.partial(bc, spec.env.config, env_params))(state.pipeline_state)
+    return recovery_transition(cfg.recovery, hyper["recovery"], state, action, stepped, demo)
+
+
+def learner_hyper(hyper: dict):
+    h = hyper["recovery"]
+    return h.ddpg, h.bc_weight
+
+
+def _init_transition(cfg, state, action, stepped):
+    hyper = RecoveryHyper.of(cfg)
+    return recovery_transition(cfg.recovery, hyper, state, action, stepped, jnp.zeros((3,)))
+
+
+@dataclasses.dataclass(frozen=True)
+class RecoveryStage:
+    """Stage 3: the recovery policy trained inside the combined agent, a warm-up block
+    at the first curriculum level, then `recovery_chunks_per_level` chunks per level
+    (levels are traced env params: one compiled chunk for all)."""
+
+    name: str = "recovery"
+    stream: int = 3
+    keys: tuple[str, ...] = (
+        "recovery", "recovery_hyper", "switch", "recovery_warmup_chunks", "recovery_demo",
+        "demo_horizon", "recovery_chunks_per_level",
+    )  # fmt: skip
+    reads: tuple[str, ...] = ("pursuit", "disc")
+    summary_key: str | None = None
+
+    def blocks(self, cfg) -> list[Block]:
+        return [Block(False, cfg.recovery_warmup_chunks, cfg.levels[0])] + [
+            Block(True, cfg.recovery_chunks_per_level, lv) for lv in cfg.levels
+        ]
+
+    def hyper(self, cfg) -> RecoveryHyper:
+        return RecoveryHyper.of(cfg)
+
+    def init(self, cfg, key, hyper) -> rollout.Runner:
+        env = cfg.train_env()
+        first = envs.curriculum_params(env.params, cfg.levels[0])
+        return rollout.init_runner(key, env, cfg.recovery.ddpg, first,
+                                   functools.partial(_init_transition, cfg))  # fmt: skip
+
+    def chunk(self, cfg, learn: bool):
+        shield = reference.shield_policy(cfg.demo_horizon)
+        demo = shield if cfg.recovery_demo == "shield" else None
+        options = Options(cfg, demo, shield if cfg.recovery.uses_bc else None)
+        spec = rollout.Step(cfg.train_env(), cfg.recovery.ddpg, learn, act, make_transition,
+                            learner_hyper, options, averaged=("danger",))  # fmt: skip
+        return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
+
+    def env_params(self, cfg, level):
+        return envs.curriculum_params(cfg.train_env().params, level)
+
+    def env_steps(self, cfg) -> int:
+        return cfg.chunk_steps * cfg.recovery.ddpg.envs_per_seed
+
+    def result(self, runner: rollout.Runner):
+        return runner.learner.actor_params
+
+    def watched(self, runner: rollout.Runner):
+        return runner.learner.actor_params, runner.learner.critic_params
+
+    def report(self, cfg, runner, metrics, hyper):
+        return rollout.chunk_row(runner, metrics), None
+
+    def memory(self, cfg, runs: int) -> int:
+        init = functools.partial(self.init, cfg, jax.random.PRNGKey(0), None)
+        return rollout.runner_bytes(init, runs, cfg.recovery.ddpg)
