@@ -65,7 +65,7 @@ envs_per_seed = 4
 max_obstacles = 8
 
 [switch]
-epsilon = 0.35  # between the tiny run's risks on the batch of test 4: both branches act
+epsilon = 0.35  # the tests pass their own thresholds (test 4: the median risk)
 """
 CFG = config.resolve(tomllib.loads(TINY), "tiny")
 METHOD = methods.get("msmar")

@@ -31,7 +31,9 @@ OTHERS = [  # the other 7 runs of the group: another seed and other traced value
 
 
 def _cfg(*sets: str):
-    return config.resolve(tomllib.loads(TINY), "tiny", None, ["recovery.bc_weight=0.4", *sets])
+    small = ["chunk_steps=4", "disc.rollout_steps=16", "disc.fit_steps=10"]
+    return config.resolve(tomllib.loads(TINY), "tiny", None,
+                          [*small, "recovery.bc_weight=0.4", *sets])  # fmt: skip
 
 
 def _train(cfgs: list, seeds: list[int]) -> dict:

@@ -639,3 +639,30 @@ def test_the_restructure_kept_the_numbers(finished):
         assert now["params_sha256"][stage] == before["params_sha256"][stage], stage
     assert now["params_sha256"]["disc"] != before["params_sha256"]["disc"]  # the known bit
     assert now == after
+
+
+def test_thresholds_are_traced_one_compiled_call_for_all(finished, monkeypatch):
+    """Issue 9 item 4: T thresholds x R seeds in one compiled evaluation (epsilon is a
+    traced value); each threshold's numbers equal evaluating it alone, bitwise."""
+    cfg, params = run_io.load_run(finished)
+    hyper = spec.RunSpec.of(METHOD, cfg).hyper
+    grid = [-0.5, cfg.epsilon, 0.4]
+    calls, real_jit = [], jax.jit
+
+    def counting_jit(fn, **kw):
+        calls.append(fn)
+        return real_jit(fn, **kw)
+
+    monkeypatch.setattr(evaluate.jax, "jit", counting_jit)
+    together = evaluate.evaluate_thresholds(METHOD, cfg, params, hyper, grid, episodes=4)
+    assert len(calls) == 1 and len(together) == 3 and all(len(t) == 2 for t in together)
+    monkeypatch.setattr(evaluate.jax, "jit", real_jit)
+    for eps, per_seed in zip(grid, together, strict=True):
+        eps_r = jax.numpy.full_like(hyper["switch"].epsilon, eps)
+        alone = {**hyper, "switch": hyper["switch"].replace(epsilon=eps_r)}
+        want = evaluate.evaluate_policy(METHOD, cfg, params, alone, "combined", episodes=4)
+        assert run_io.json_safe(per_seed) == run_io.json_safe(want), eps
+    default = evaluate.evaluate_policy(METHOD, cfg, params, hyper, "combined", episodes=4)
+    assert run_io.json_safe(together[1]) == run_io.json_safe(default)
+    fractions = [np.mean([s["recovery_fraction"] for s in t]) for t in together]
+    assert fractions[0] >= fractions[1] >= fractions[2]  # a higher threshold switches less

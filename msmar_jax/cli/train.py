@@ -11,7 +11,7 @@ import sys
 
 from msmar_jax.cli import int_in
 
-DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[1] / "experiments/configs/msmar.toml"
+DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[2] / "experiments/configs/msmar.toml"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

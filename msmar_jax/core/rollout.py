@@ -169,3 +169,28 @@ def runner_bytes(init: Callable, runs: int, cfg: ddpg.DDPGConfig) -> int:
     one = jax.eval_shape(init)
     item = replay.item_bytes(one.buffer)
     return runs * replay.tree_bytes(one) + ddpg.update_bytes(runs, cfg, item)
+
+
+class DDPGStage:
+    """What every DDPG stage built on this module shares (its runner is a `Runner`):
+    a subclass gives `ddpg_config(cfg)` and `init`, the rest of the Stage protocol's
+    bookkeeping is here."""
+
+    def ddpg_config(self, cfg) -> ddpg.DDPGConfig:
+        raise NotImplementedError
+
+    def env_steps(self, cfg) -> int:
+        return cfg.chunk_steps * self.ddpg_config(cfg).envs_per_seed
+
+    def result(self, runner: Runner):
+        return runner.learner.actor_params
+
+    def watched(self, runner: Runner):
+        return runner.learner.actor_params, runner.learner.critic_params
+
+    def report(self, cfg, runner, metrics, hyper):
+        return chunk_row(runner, metrics), None
+
+    def memory(self, cfg, runs: int) -> int:
+        init = functools.partial(self.init, cfg, jax.random.PRNGKey(0), None)
+        return runner_bytes(init, runs, self.ddpg_config(cfg))

@@ -78,8 +78,7 @@ class Checkpoints:
             integrity.write_manifest(self.dir / str(done))
         except Exception as exc:  # a full disk, permissions, ...
             raise TrainingFailure(
-                f"{self.dir / str(done)}: cannot write the checkpoint "
-                f"({type(exc).__name__}: {exc})"
+                f"{self.dir / str(done)}: cannot write the checkpoint ({type(exc).__name__}: {exc})"
             ) from exc
 
     def read_meta(self, mngr, step: int) -> dict:

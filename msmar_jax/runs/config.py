@@ -245,8 +245,8 @@ def _method(data: dict, source: str):
     try:
         return methods.get(name)
     except ValueError:
-        raise ConfigError(f"{source}: method={show(name)} must be one of "
-                          f"{', '.join(methods.NAMES)}") from None  # fmt: skip
+        names = ", ".join(map(repr, methods.NAMES))
+        raise ConfigError(f"{source}: method={show(name)} must be one of {names}") from None
 
 
 def _config_class(data: dict, source: str):

@@ -13,11 +13,9 @@ inside a compiled step (a few batch-sized arrays) and the interpreter itself (~1
 
 from __future__ import annotations
 
-import math
 import os
 
 import jax
-import jax.numpy as jnp
 
 from msmar_jax import methods
 from msmar_jax.core.replay import tree_bytes

@@ -59,7 +59,9 @@ class RunSpec:
 
 def init(stage, cfg, spec: RunSpec):
     """The stage's runners [R] (one compiled call)."""
-    return jax.jit(jax.vmap(functools.partial(stage.init, cfg)))(spec.keys(stage.stream), spec.hyper)
+    return jax.jit(jax.vmap(functools.partial(stage.init, cfg)))(
+        spec.keys(stage.stream), spec.hyper
+    )
 
 
 def chunk_fn(stage, cfg, learn: bool, axis: str):

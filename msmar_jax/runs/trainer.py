@@ -69,7 +69,9 @@ class Trainer:
         out = {}
         for stage in self.method.stages:
             if plan.runner_key(stage.name) in keys:
-                out[plan.runner_key(stage.name)] = spec.abstract_runner(stage, self.cfg, self.runs.runs)
+                out[plan.runner_key(stage.name)] = spec.abstract_runner(
+                    stage, self.cfg, self.runs.runs
+                )
             if stage.name in keys:
                 out[stage.name] = spec.abstract_result(stage, self.cfg, self.runs.runs)
         return {k: out[k] for k in keys}

@@ -6,8 +6,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import jax
-
 from envs import reference
 from msmar_jax.core import ddpg, rollout
 from msmar_jax.methods.base import Block
@@ -37,7 +35,7 @@ def learner_hyper(hyper):
 
 
 @dataclasses.dataclass(frozen=True)
-class PursuitStage:
+class PursuitStage(rollout.DDPGStage):
     """Stage 1: DDPG pursuit against `pursuit_evader`, warm-up chunks then learning."""
 
     name: str = "pursuit"
@@ -68,18 +66,5 @@ class PursuitStage:
     def env_params(self, cfg, level):
         return cfg.pursuit_env().params
 
-    def env_steps(self, cfg) -> int:
-        return cfg.chunk_steps * cfg.pursuit.envs_per_seed
-
-    def result(self, runner: rollout.Runner):
-        return runner.learner.actor_params
-
-    def watched(self, runner: rollout.Runner):
-        return runner.learner.actor_params, runner.learner.critic_params
-
-    def report(self, cfg, runner, metrics, hyper):
-        return rollout.chunk_row(runner, metrics), None
-
-    def memory(self, cfg, runs: int) -> int:
-        init = functools.partial(self.init, cfg, jax.random.PRNGKey(0), None)
-        return rollout.runner_bytes(init, runs, cfg.pursuit)
+    def ddpg_config(self, cfg) -> ddpg.DDPGConfig:
+        return cfg.pursuit

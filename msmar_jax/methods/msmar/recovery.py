@@ -138,7 +138,7 @@ def _init_transition(cfg, state, action, stepped):
 
 
 @dataclasses.dataclass(frozen=True)
-class RecoveryStage:
+class RecoveryStage(rollout.DDPGStage):
     """Stage 3: the recovery policy trained inside the combined agent, a warm-up block
     at the first curriculum level, then `recovery_chunks_per_level` chunks per level
     (levels are traced env params: one compiled chunk for all)."""
@@ -177,18 +177,5 @@ class RecoveryStage:
     def env_params(self, cfg, level):
         return envs.curriculum_params(cfg.train_env().params, level)
 
-    def env_steps(self, cfg) -> int:
-        return cfg.chunk_steps * cfg.recovery.ddpg.envs_per_seed
-
-    def result(self, runner: rollout.Runner):
-        return runner.learner.actor_params
-
-    def watched(self, runner: rollout.Runner):
-        return runner.learner.actor_params, runner.learner.critic_params
-
-    def report(self, cfg, runner, metrics, hyper):
-        return rollout.chunk_row(runner, metrics), None
-
-    def memory(self, cfg, runs: int) -> int:
-        init = functools.partial(self.init, cfg, jax.random.PRNGKey(0), None)
-        return rollout.runner_bytes(init, runs, cfg.recovery.ddpg)
+    def ddpg_config(self, cfg) -> ddpg.DDPGConfig:
+        return cfg.recovery.ddpg
