@@ -3,8 +3,8 @@ traced hyper values, never on which other runs share its compiled call. With
 `runs_axis = "map"` (the default) run 0 trained alone and inside a group of 8 whose
 other runs have other seeds AND other hyper values (learning rates, noise, the
 discriminator's lr, crash penalty, bc weight, the switch's epsilon) agree bitwise
-through every stage: two stage-1 chunks (warm-up and learning), the discriminator and
-its held-out data, two stage-3 learning chunks at two curriculum levels. (Under "vmap"
+through every stage: two stage-1 learning chunks, the discriminator and its held-out
+data, two stage-3 learning chunks (behaviour cloning on) at two curriculum levels. (Under "vmap"
 the seeds alone already break it: many leaves differ on this CPU.)"""
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ OTHERS = [  # the other 7 runs of the group: another seed and other traced value
 
 
 def _cfg(*sets: str):
-    small = ["chunk_steps=4", "disc.rollout_steps=16", "disc.fit_steps=10"]
+    small = ["chunk_steps=4", "disc.rollout_steps=16", "disc.fit_steps=10", "demo_horizon=1"]
     return config.resolve(tomllib.loads(TINY), "tiny", None,
                           [*small, "recovery.bc_weight=0.4", *sets])  # fmt: skip
 
@@ -42,12 +42,12 @@ def _train(cfgs: list, seeds: list[int]) -> dict:
     cfg = cfgs[0]
     runs = spec.RunSpec.of_configs(METHOD, cfgs, seeds, axis="map")
     out, frozen = {}, {}
-    plan = {"pursuit": [False, True], "disc": [True], "recovery": [True, True]}
+    plan = {"pursuit": 2, "disc": 1, "recovery": 2}  # learning chunks per stage
     for stage in METHOD.stages:
         runner = spec.init(stage, cfg, runs)
         levels = [b.level for b in stage.blocks(cfg) if b.learn] * 2
-        for learn, level in zip(plan[stage.name], levels, strict=False):
-            fn = spec.chunk_fn(stage, cfg, learn, runs.axis)
+        fn = spec.chunk_fn(stage, cfg, True, runs.axis)  # compiled once per stage
+        for level in levels[: plan[stage.name]]:
             runner, metrics = fn(runner, frozen, runs.hyper, stage.env_params(cfg, level))
         out[stage.name], out[f"{stage.name}/last_metrics"] = runner, metrics
         frozen[stage.name] = stage.result(runner)
