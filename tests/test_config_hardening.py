@@ -424,3 +424,22 @@ def _train(tmp_path, content: bytes, *args) -> subprocess.CompletedProcess:
 def test_msmar_train_refuses_with_exit_2(tmp_path, content, args, needle):
     proc = _train(tmp_path, content, *args)
     assert needle in proc.stderr and str(tmp_path / "c.toml") in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize(
+    "slots, levels, needle",
+    [
+        (6, [0, 1], "for train_scenario='mixed' (n_obstacles=8 must be an integer in [0, 6]"),
+        (10, [0, 3], "for levels=[0, 3] (up to 12 obstacles)"),
+    ],
+)
+def test_too_few_obstacle_slots_are_refused_when_the_config_is_read(slots, levels, needle):
+    """A scenario or curriculum level with more obstacles than the observation's slots
+    is a config error naming the key, not a failure inside the env later (or a level's
+    obstacles silently beyond the slots)."""
+    sets = [f"recovery.ddpg.max_obstacles={slots}", f"disc.max_obstacles={slots}",
+            f"levels={levels}"]  # fmt: skip
+    with pytest.raises(config.ConfigError, match="recovery.ddpg.max_obstacles=") as err:
+        config.load(TOML, None, sets)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+    config.load(TOML, None, [s.replace(f"={slots}", "=12") for s in sets])  # enough: fine

@@ -111,6 +111,26 @@ class PipelineConfig:
                 f"disc.max_obstacles={self.disc.max_obstacles} must equal "
                 f"recovery.ddpg.max_obstacles={self.recovery.ddpg.max_obstacles} (one env)"
             )
+        self._check_slots()
+
+    def _check_slots(self) -> None:
+        """Enough obstacle slots for both scenarios and every curriculum level (found
+        here, not later inside the env: a level's obstacles beyond the slots would be
+        dropped)."""
+        slots = self.recovery.ddpg.max_obstacles
+        for key in ("train_scenario", "eval_scenario"):
+            scenario = getattr(self, key)
+            try:
+                envs.make(scenario, max_obstacles=slots)
+            except ValueError as exc:
+                raise ValueError(f"recovery.ddpg.max_obstacles={slots}: too few obstacle slots "
+                                 f"for {key}={scenario!r} ({exc})") from None  # fmt: skip
+        top = max(envs.CURRICULUM[lv][0] for lv in self.levels)
+        if top > slots:
+            raise ValueError(
+                f"recovery.ddpg.max_obstacles={slots}: too few obstacle slots for levels="
+                f"{list(self.levels)} (up to {top} obstacles); raise it with disc.max_obstacles"
+            )
 
     @property
     def epsilon(self) -> float:
