@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_train_cli import TINY
 
 import envs
 import msmar_jax
@@ -19,55 +20,29 @@ from msmar_jax.core import rollout
 from msmar_jax.methods.msmar import discriminator, switch
 from msmar_jax.runs import config, run_io
 
-# Tiny widths and budgets; no learning chunks (0 chunks compile nothing), "random"
-# warm-up actions and no pursuit probe, so the trainer's run is compile-bound only.
-TINY = """
-seeds = 2
-chunk_steps = 3
-checkpoint_every = 100
-pursuit_warmup_chunks = 1
-pursuit_chunks = 0
-pursuit_demo = "random"
-levels = [1]
-recovery_warmup_chunks = 1
-recovery_chunks_per_level = 0
-recovery_demo = "random"
-demo_horizon = 2
-eval_episodes = 4
-eval_pursuit_evaders = []
-
-[pursuit]
-actor_hidden = [16]
-critic_hidden = [16]
-batch_size = 8
-buffer_capacity = 64
-envs_per_seed = 4
-updates_per_step = 1
-
-[disc]
-n_heads = 3
-hidden = [16]
-rollout_envs = 4
-rollout_steps = 10
-batch_size = 16
-fit_steps = 5
-max_obstacles = 8
-
-[recovery]
-bc_weight = 0.0
-
-[recovery.ddpg]
-actor_hidden = [16]
-critic_hidden = [16]
-batch_size = 8
-buffer_capacity = 64
-envs_per_seed = 4
-max_obstacles = 8
-
-[switch]
-epsilon = 0.35  # the tests pass their own thresholds (test 4: the median risk)
-"""
-CFG = config.resolve(tomllib.loads(TINY), "tiny")
+# test_train_cli's tiny config, smaller still: one level, 8 obstacle slots, tiny replays
+# and discriminator budgets (every value these tests depend on is set here)
+SMALLER = [
+    "chunk_steps=3",
+    "levels=[1]",
+    "pursuit_chunks=0",
+    "recovery_chunks_per_level=0",
+    'pursuit_demo="random"',
+    'recovery_demo="random"',
+    "eval_pursuit_evaders=[]",
+    "checkpoint_every=100",
+    "pursuit.batch_size=8",
+    "pursuit.buffer_capacity=64",
+    "recovery.ddpg.batch_size=8",
+    "recovery.ddpg.buffer_capacity=64",
+    "recovery.ddpg.max_obstacles=8",
+    "disc.max_obstacles=8",
+    "disc.rollout_steps=10",
+    "disc.batch_size=16",
+    "disc.fit_steps=5",
+    "switch.epsilon=0.35",  # the tests pass their own thresholds (test 4: the median risk)
+]
+CFG = config.resolve(tomllib.loads(TINY), "tiny", None, SMALLER)
 METHOD = methods.get("msmar")
 
 
@@ -284,7 +259,7 @@ def saved(tmp_path_factory):
     _, obs, g = _observations(CFG)
     seed1 = jax.tree.map(lambda a: a[1], params)
     eps = float(np.median(np.asarray(switch.risk(CFG, seed1, obs, g))))
-    cfg = config.resolve(tomllib.loads(TINY), "tiny", None, [f"switch.epsilon={eps!r}"])
+    cfg = config.resolve(tomllib.loads(TINY), "tiny", None, [*SMALLER, f"switch.epsilon={eps!r}"])
     run_dir = tmp_path_factory.mktemp("saved_run")
     run_io.save_run(run_dir, cfg, params)
     return run_dir

@@ -57,17 +57,22 @@ def _check_and_clean(obstacles, mask) -> tuple[jax.Array, jax.Array]:
     return jnp.where(mask[..., None], obstacles, 0.0), mask
 
 
-class AttentionEncoder(nn.Module):
+class SlotEncoder(nn.Module):
+    """The fields every obstacle encoder has: the widths of its per-slot (or flat) MLP,
+    the output size of z, and the activation."""
+
+    hidden: tuple[int, ...]
+    out: int
+    activation: Activation = nn.relu
+
+
+class AttentionEncoder(SlotEncoder):
     """Masked attention pooling (paper eqs. 13-15): [..., N, F] -> z = sum_i alpha_i h_i [..., out].
 
     h_i = MLP(x_i) [out] shared over slots; e_i = q . h_i with a learnable query
     q [out]; alpha = softmax of e over valid slots only (max over valid slots
     subtracted; alpha = 0 exactly on padding). All slots masked gives z = 0.
     """
-
-    hidden: tuple[int, ...]
-    out: int
-    activation: Activation = nn.relu
 
     @nn.compact
     def __call__(self, obstacles, mask) -> jax.Array:
@@ -90,16 +95,12 @@ class AttentionEncoder(nn.Module):
         return z
 
 
-class MLPEncoder(nn.Module):
+class MLPEncoder(SlotEncoder):
     """No-attention ablation: MLP over [zeroed flat obstacles, mask] [..., N*F + N] -> [..., out].
 
     The padded slots are zeroed, so the layer sees N*F + N inputs that depend on
     the valid slots and their positions only (slot order matters here, unlike attention).
     """
-
-    hidden: tuple[int, ...]
-    out: int
-    activation: Activation = nn.relu
 
     @nn.compact
     def __call__(self, obstacles, mask) -> jax.Array:
@@ -153,31 +154,23 @@ def _recurrent_encode(module: nn.Module, obstacles, mask, cell: str) -> jax.Arra
     return z
 
 
-class LSTMEncoder(nn.Module):
+class LSTMEncoder(SlotEncoder):
     """LSTM over slots in order (nearest first), skipping padded slots, [..., N, F] -> [..., out].
 
     Each slot is first embedded by an activated MLP with widths `hidden` (none if
     empty); z is the final hidden state h (zeros when all slots are masked).
     """
 
-    hidden: tuple[int, ...]
-    out: int
-    activation: Activation = nn.relu
-
     @nn.compact
     def __call__(self, obstacles, mask) -> jax.Array:
         return _recurrent_encode(self, obstacles, mask, "lstm")
 
 
-class RNNEncoder(nn.Module):
+class RNNEncoder(SlotEncoder):
     """Elman RNN (flax SimpleCell, tanh) over slots in order, skipping padded slots.
 
     Same layout as `LSTMEncoder`: [..., N, F] -> final hidden state [..., out].
     """
-
-    hidden: tuple[int, ...]
-    out: int
-    activation: Activation = nn.relu
 
     @nn.compact
     def __call__(self, obstacles, mask) -> jax.Array:
