@@ -182,6 +182,9 @@ class DDPGStage:
     def env_steps(self, cfg) -> int:
         return cfg.chunk_steps * self.ddpg_config(cfg).envs_per_seed
 
+    def static(self, cfg) -> tuple:
+        return ()
+
     def result(self, runner: Runner):
         return runner.learner.actor_params
 

@@ -43,6 +43,11 @@ class Stage(Protocol):
     keys: tuple[str, ...]  # config keys (top-level) its result depends on, with earlier stages'
     reads: tuple[str, ...]  # earlier stages whose results it reads (frozen)
     summary_key: str | None  # where evaluation.json keeps its report's summary
+    # dotted config keys (or whole tables) whose values reach the stage only through
+    # `hyper(cfg)`: a sweep varies them per run inside one compiled call
+    traced: tuple[str, ...]
+
+    def static(self, cfg) -> tuple: ...  # static facts derived from traced keys (e.g. bc on)
 
     def blocks(self, cfg) -> list[Block]: ...
     def hyper(self, cfg) -> Any: ...
@@ -101,6 +106,17 @@ class Method:
     threshold: tuple[str, str, str] | None = None
     probes: tuple[Probe, ...] = ()
     migrate: Callable | None = None  # a config table of an earlier version -> today's
+    policy_traced: tuple[str, ...] = ()  # the config keys `policy_hyper` reads (traced)
+
+    @property
+    def main(self) -> str:
+        """The policy a sweep scores: the first of `paired`, else the first policy."""
+        return self.paired[0] if self.paired else next(iter(self.policies))
+
+    @property
+    def traced(self) -> tuple[str, ...]:
+        """Every traced config key (or table) of the method: its stages' and policies'."""
+        return tuple(k for s in self.stages for k in s.traced) + self.policy_traced
 
     def stage(self, name: str):
         for s in self.stages:

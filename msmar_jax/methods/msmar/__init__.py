@@ -42,4 +42,5 @@ METHOD = Method(
         ),
     ),  # fmt: skip
     migrate=migrate,
+    policy_traced=("switch.epsilon",),
 )

@@ -361,6 +361,10 @@ class DiscriminatorStage:
     keys: tuple[str, ...] = ("train_scenario", "levels", "disc", "eval_evader")
     reads: tuple[str, ...] = ("pursuit",)
     summary_key: str | None = "discriminator"
+    traced: tuple[str, ...] = ("disc.lr", "disc.gamma_s", "disc.td_tau")
+
+    def static(self, cfg) -> tuple:
+        return ()
 
     def blocks(self, cfg) -> list[Block]:
         return [Block(True, 1)]

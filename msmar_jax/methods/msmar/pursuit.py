@@ -46,6 +46,7 @@ class PursuitStage(rollout.DDPGStage):
     )  # fmt: skip
     reads: tuple[str, ...] = ()
     summary_key: str | None = None
+    traced: tuple[str, ...] = ("pursuit_hyper",)
 
     def blocks(self, cfg) -> list[Block]:
         return [Block(False, cfg.pursuit_warmup_chunks), Block(True, cfg.pursuit_chunks)]

@@ -151,6 +151,14 @@ class RecoveryStage(rollout.DDPGStage):
     )  # fmt: skip
     reads: tuple[str, ...] = ("pursuit", "disc")
     summary_key: str | None = None
+    traced: tuple[str, ...] = (
+        "recovery_hyper", "recovery.crash_penalty", "recovery.closing_weight",
+        "recovery.bc_weight",
+    )  # fmt: skip
+
+    def static(self, cfg) -> tuple:
+        """Whether the behaviour-cloning term exists is static (its weight is traced)."""
+        return (("recovery.uses_bc", cfg.recovery.uses_bc),)
 
     def blocks(self, cfg) -> list[Block]:
         return [Block(False, cfg.recovery_warmup_chunks, cfg.levels[0])] + [
