@@ -1,4 +1,5 @@
 import json
+import os
 import pathlib
 
 import pytest
@@ -12,3 +13,32 @@ def golden():
     if not GOLDEN.exists():
         pytest.fail(f"golden cases not found at {GOLDEN}")
     return json.loads(GOLDEN.read_text())
+
+
+@pytest.fixture(scope="session")
+def work(tmp_path_factory):
+    """A folder with tiny.toml (test_train_cli.TINY) and a shared XLA compilation cache
+    for the subprocesses of every module."""
+    from test_train_cli import TINY
+
+    root = tmp_path_factory.mktemp("train_cli")
+    (root / "tiny.toml").write_text(TINY)
+    env = dict(os.environ)
+    env.update(
+        JAX_COMPILATION_CACHE_DIR=str(root / "xla_cache"),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+    )
+    return root, env
+
+
+@pytest.fixture(scope="session")
+def finished(work):
+    """An uninterrupted tiny run (`msmar train tiny.toml`, 2 seeds)."""
+    from test_train_cli import _train
+
+    out = work[0] / "uninterrupted"
+    proc = _train(work, out)
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr
+    return out

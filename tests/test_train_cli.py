@@ -100,20 +100,6 @@ SCHEMA = {
 }
 
 
-@pytest.fixture(scope="module")
-def work(tmp_path_factory):
-    """A folder with tiny.toml and a shared XLA compilation cache for the subprocesses."""
-    root = tmp_path_factory.mktemp("train_cli")
-    (root / "tiny.toml").write_text(TINY)
-    env = dict(os.environ)
-    env.update(
-        JAX_COMPILATION_CACHE_DIR=str(root / "xla_cache"),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-    )
-    return root, env
-
-
 def _train(work, out, *extra, config_file=True, **popen):
     root, env = work
     cmd = [sys.executable, "-m", "msmar_jax", "train", "--out", str(out)]
@@ -123,16 +109,6 @@ def _train(work, out, *extra, config_file=True, **popen):
         [*cmd, *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         **popen,
     )  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def finished(work):
-    """An uninterrupted tiny run."""
-    out = work[0] / "uninterrupted"
-    proc = _train(work, out)
-    stdout, stderr = proc.communicate(timeout=600)
-    assert proc.returncode == 0, stderr
-    return out
 
 
 def _rows(run_dir):

@@ -157,3 +157,61 @@ def success_time_summary(
     else:
         ci = _t_interval(with_success, level)
     return SuccessTimeSummary(ci.mean, ci.lo, ci.hi, n_with, n_without, tuple(per_seed))
+
+
+# ------------------------------------------------------------ intervals of rates
+
+
+class RateCI(NamedTuple):
+    """A rate's mean over seeds and an interval inside [0, 1], and which interval."""
+
+    mean: float
+    lo: float
+    hi: float
+    method: str
+
+
+BOOTSTRAP_MIN_SEEDS = 5  # below this a bootstrap over seeds is too coarse: Wilson instead
+BOOTSTRAP_RESAMPLES = 10_000
+
+
+def wilson_ci(successes: float, n: float, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (successes of n trials)."""
+    _check_level(level)
+    if n <= 0:
+        raise ValueError("wilson_ci needs n > 0 trials")
+    z = float(scipy.stats.norm.ppf(0.5 + level / 2.0))
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def bootstrap_ci(values, level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES,
+                 seed: int = 0) -> tuple[float, float]:  # fmt: skip
+    """Percentile bootstrap interval of the mean of values [S] (resampling seeds with
+    replacement, a fixed generator): it lies inside [min, max] of the values."""
+    _check_level(level)
+    x = _clean(values, "raise", "values")
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, (resamples, x.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [0.5 - level / 2.0, 0.5 + level / 2.0])
+    return float(lo), float(hi)
+
+
+def rate_ci(per_seed, episodes: int | None = None, level: float = 0.95) -> RateCI:
+    """Mean over seeds of a rate in [0, 1] with an interval that stays in [0, 1]: with
+    at least BOOTSTRAP_MIN_SEEDS seeds the percentile bootstrap over seeds; with fewer,
+    where `episodes` (per seed) says the rate is a count of episodes, the Wilson interval
+    of the pooled episodes (it ignores the spread between seeds: it is the interval of
+    these trained policies, not of the training procedure)."""
+    x = _clean(per_seed, "raise", "per_seed")
+    if np.any((x < 0) | (x > 1)):
+        raise ValueError("rate_ci needs rates in [0, 1]")
+    mean = float(x.mean())
+    if x.size >= BOOTSTRAP_MIN_SEEDS or episodes is None:
+        lo, hi = bootstrap_ci(x, level)
+        return RateCI(mean, lo, hi, f"percentile bootstrap over {x.size} seeds")
+    n = episodes * x.size
+    lo, hi = wilson_ci(float(np.round(x * episodes).sum()), n, level)
+    return RateCI(mean, lo, hi, f"Wilson over {n} pooled episodes ({x.size} seeds)")

@@ -76,7 +76,11 @@ def available_bytes() -> int | None:
 
 
 def gib(n: int) -> str:
-    return f"{n / 2**30:.2f} GiB"
+    """Bytes for a message: GiB with 2 decimals, or MiB / KiB where that would read 0.00."""
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20)):
+        if n >= 0.01 * scale:
+            return f"{n / scale:.2f} {unit}"
+    return f"{n / 2**10:.2f} KiB"
 
 
 def check(need: dict[str, int], what: str, available: int | None = None) -> None:

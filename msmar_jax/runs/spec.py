@@ -10,6 +10,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from msmar_jax.core.axis import over_runs
 
@@ -25,19 +28,53 @@ def stack(trees: list):
     return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
 
 
+RUNS = "runs"  # the mesh axis the runs are sharded over
+
+
+def runs_mesh(devices: int | None = None) -> Mesh | None:
+    """A 1-D mesh ("runs") over the first `devices` of jax.devices() (default all);
+    None for one device (nothing to shard)."""
+    have = jax.devices()
+    n = len(have) if devices is None else devices
+    if n > len(have):
+        raise ValueError(
+            f"--devices {n}: JAX sees {len(have)} device(s) ({have[0].platform}); "
+            "on a CPU set XLA_FLAGS=--xla_force_host_platform_device_count=N"
+        )
+    return None if n == 1 else Mesh(np.asarray(have[:n]), (RUNS,))
+
+
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
     """R runs of one method and config group: their seeds and their traced hyper values
     [R] ({stage or policy part: values}, `Method.hyper`), and how the runs share a
-    compiled call (`axis`: "map" or "vmap")."""
+    compiled call (`axis`: "map" or "vmap"). With a `mesh` the runs axis is sharded over
+    its devices (`NamedSharding(mesh, P("runs"))`), each device running its own runs;
+    the last `pad` runs are copies that only make R a multiple of the device count
+    (`real` drops them before anything is reported)."""
 
     seeds: tuple[int, ...]
     hyper: object
     axis: str = "map"
+    mesh: Mesh | None = None
+    pad: int = 0
 
     @property
     def runs(self) -> int:
         return len(self.seeds)
+
+    def sharding(self) -> NamedSharding | None:
+        return None if self.mesh is None else NamedSharding(self.mesh, P(RUNS))
+
+    def place(self, tree):
+        """`tree` [R, ...] on the mesh (sharded over runs), or unchanged without one."""
+        where = self.sharding()
+        return tree if where is None else jax.device_put(tree, where)
+
+    def real(self, tree):
+        """`tree` [R, ...] without the padding runs."""
+        n = self.runs - self.pad
+        return tree if not self.pad else jax.tree.map(lambda a: a[:n], tree)
 
     @staticmethod
     def of(method, cfg) -> RunSpec:
@@ -56,25 +93,37 @@ class RunSpec:
     def keys(self, stream: int) -> jax.Array:
         return seed_keys(self.seeds, stream)
 
+    def with_hyper(self, hyper) -> RunSpec:
+        return dataclasses.replace(self, hyper=hyper)
+
 
 def init(stage, cfg, spec: RunSpec):
-    """The stage's runners [R] (one compiled call)."""
-    return jax.jit(jax.vmap(functools.partial(stage.init, cfg)))(
+    """The stage's runners [R] (one compiled call; placed on the runs mesh)."""
+    runners = jax.jit(jax.vmap(functools.partial(stage.init, cfg)))(
         spec.keys(stage.stream), spec.hyper
     )
+    return spec.place(runners)
 
 
-def chunk_fn(stage, cfg, learn: bool, axis: str):
+def chunk_fn(stage, cfg, learn: bool, axis: str, mesh: Mesh | None = None):
     """Jitted `fn(runner [R], frozen [R], hyper [R], env_params) -> (runner, metrics [R])`:
-    one chunk of every run (the runner is donated)."""
-    one = stage.chunk(cfg, learn)
-    return jax.jit(over_runs(one, (0, 0, 0, None), axis), donate_argnums=0)
+    one chunk of every run (the runner is donated). With a mesh, each device runs its
+    own block of runs (`shard_map`: no communication; runs are independent)."""
+    fn = over_runs(stage.chunk(cfg, learn), (0, 0, 0, None), axis)
+    if mesh is not None:
+        runs = P(RUNS)
+        fn = jax.shard_map(fn, mesh=mesh, in_specs=(runs, runs, runs, P()),
+                           out_specs=(runs, runs), check_vma=False)  # fmt: skip
+    return jax.jit(fn, donate_argnums=0)
 
 
-def abstract_runner(stage, cfg, runs: int):
-    """Shapes and dtypes of the stage's runners [R] (restore targets)."""
+def abstract_runner(stage, cfg, runs: int, sharding=None):
+    """Shapes and dtypes of the stage's runners [R] (restore targets, with the runs'
+    sharding when they are sharded)."""
     one = jax.eval_shape(functools.partial(stage.init, cfg, jax.random.PRNGKey(0), None))
-    return jax.tree.map(lambda a: jax.ShapeDtypeStruct((runs, *a.shape), a.dtype), one)
+    return jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct((runs, *a.shape), a.dtype, sharding=sharding), one
+    )
 
 
 def abstract_result(stage, cfg, runs: int):

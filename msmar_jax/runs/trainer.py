@@ -45,15 +45,24 @@ def _all_finite(tree) -> jax.Array:
 class Trainer:
     """Runs (or resumes) the tasks of one run directory."""
 
-    def __init__(self, cfg, run_dir, *, progress: bool = True):
+    def __init__(self, cfg, run_dir, *, progress: bool = True, runs: spec.RunSpec | None = None,
+                 stages: tuple[str, ...] | None = None, inputs: dict | None = None):  # fmt: skip
+        """`msmar train`'s run: every stage of cfg.seeds seeds, then the evaluation. A
+        sweep's unit (`msmar_jax.runs.sweep`): the `runs` given (seeds x hyper values,
+        maybe sharded), only the named `stages` (no evaluation), `inputs` the results
+        [R] of the earlier stages they read (not checkpointed: the caller has them)."""
         self.cfg, self.method = cfg, methods.get(cfg.method)
-        self.runs = spec.RunSpec.of(self.method, cfg)
+        self.runs = runs or spec.RunSpec.of(self.method, cfg)
         self.tasks = plan.plan(self.method, cfg)
+        if stages is not None:
+            self.tasks = [t for t in self.tasks if t.stage in stages]
+        self.inputs = dict(inputs or {})
         self.run_dir = pathlib.Path(run_dir).resolve()
         self.ckpt = Checkpoints(self.run_dir, self.stage_ends())
         self.ckpt_dir = self.ckpt.dir
         self.progress = logs.Progress(self.tasks, progress)
         self._fns: dict = {}
+        self.compile_s: dict[str, float] = {}  # per compiled chunk function, this process
 
     def stage_ends(self) -> list[int]:
         """Checkpoint steps (tasks done) at the end of each stage."""
@@ -70,7 +79,7 @@ class Trainer:
         for stage in self.method.stages:
             if plan.runner_key(stage.name) in keys:
                 out[plan.runner_key(stage.name)] = spec.abstract_runner(
-                    stage, self.cfg, self.runs.runs
+                    stage, self.cfg, self.runs.runs, self.runs.sharding()
                 )
             if stage.name in keys:
                 out[stage.name] = spec.abstract_result(stage, self.cfg, self.runs.runs)
@@ -88,14 +97,20 @@ class Trainer:
                                   f"than {self.run_dir / run_io.CONFIG_FILE}")  # fmt: skip
         keys = plan.state_keys(self.method, self.tasks, meta["done"])
         if not keys:
-            return {}, meta
-        return self.ckpt.read_state(mngr, step, self.abstract_state(keys)), meta
+            return dict(self.inputs), meta
+        state = self.ckpt.read_state(mngr, step, self.abstract_state(keys))
+        return {**self.inputs, **self.runs.place(state)}, meta
 
     # --------------------------------------------------------------------- tasks
 
-    def _fn(self, stage, learn: bool):
+    def _fn(self, stage, learn: bool, args):
+        """The stage's compiled chunk, compiled ahead of its first call (timed)."""
         if (stage.name, learn) not in self._fns:
-            self._fns[stage.name, learn] = spec.chunk_fn(stage, self.cfg, learn, self.runs.axis)
+            t0 = time.perf_counter()
+            jitted = spec.chunk_fn(stage, self.cfg, learn, self.runs.axis, self.runs.mesh)
+            self._fns[stage.name, learn] = jitted.lower(*args).compile()
+            name = f"{stage.name}/{'learn' if learn else 'warmup'}"
+            self.compile_s[name] = round(time.perf_counter() - t0, 3)
         return self._fns[stage.name, learn]
 
     def _chunk(self, task: plan.Task, state: dict, extra: dict) -> tuple[dict, dict, object]:
@@ -105,9 +120,9 @@ class Trainer:
         key = plan.runner_key(stage.name)
         runner = state.pop(key, None) or spec.init(stage, cfg, self.runs)
         frozen = {name: state[name] for name in stage.reads}
-        fn = self._fn(stage, task.learn)
-        runner, m = fn(runner, frozen, self.runs.hyper, stage.env_params(cfg, task.level))
-        fields, summary = stage.report(cfg, runner, m, self.runs.hyper)
+        args = (runner, frozen, self.runs.hyper, stage.env_params(cfg, task.level))
+        runner, m = self._fn(stage, task.learn, args)(*args)
+        fields, summary = stage.report(cfg, *self.runs.real((runner, m, self.runs.hyper)))
         state[key] = runner
         if summary is not None:
             extra[stage.summary_key] = summary
@@ -116,6 +131,7 @@ class Trainer:
                "chunk": task.chunk, **fields, "wall_s": round(wall, 3)}  # fmt: skip
         if stage.env_steps(cfg):
             row["env_steps_per_s"] = round(stage.env_steps(cfg) * self.runs.runs / wall, 1)
+            # counting the padding's runs too: they cost the same time
         return state, row, stage.watched(runner)
 
     def _evaluate(self, state: dict, extra: dict) -> dict:
@@ -229,7 +245,7 @@ class Trainer:
             return self.restore(mngr, latest)
         run_io.save_config(self.run_dir, self.cfg)
         if from_run is None:
-            return {}, {"done": 0, "rows": [], "config": config.dumps(self.cfg)}
+            return dict(self.inputs), {"done": 0, "rows": [], "config": config.dumps(self.cfg)}
         state, meta = self.from_run(from_run)
         self.ckpt.save(mngr, meta["done"], state, meta)
         return state, meta
@@ -250,12 +266,17 @@ class Trainer:
                     state = self._finish_stage(task.stage, state)
                 if end or (task.chunk + 1) % self.cfg.checkpoint_every == 0:
                     meta = {"done": i + 1, "rows": log.rows, "config": meta["config"], **extra}
-                    self.ckpt.save(mngr, i + 1, state, meta)
+                    own = {k: v for k, v in state.items() if k not in self.inputs}
+                    self.ckpt.save(mngr, i + 1, own, meta)
         finally:
             self.progress.close()
             log.close()
         summaries = {s.summary_key: extra.get(s.summary_key)
                      for s in self.method.stages if s.summary_key}  # fmt: skip
+        if "evaluation" not in extra:  # a sweep's unit: its stages' results [R], no files
+            trained = {t.stage for t in self.tasks}
+            results = {s.name: state[s.name] for s in self.method.stages if s.name in trained}
+            return {"results": results, "summaries": summaries, "rows": log.rows}
         result = {**extra["evaluation"], **summaries}
         run_io.write_json_atomic(self.run_dir / "evaluation.json", result)
         run_io.save_params(self.run_dir, self.final_params(state))

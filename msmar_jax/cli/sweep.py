@@ -1,0 +1,165 @@
+"""`msmar sweep CONFIG [--profile P] --grid KEY=V1,V2,... [--grid ...] [--random N --space
+KEY=log:LO:HI|lin:LO:HI|choice:A,B ...] [--seeds N] [--metric NAME] [--out DIR] [--resume]
+[--engine local|ray] [--address ADDR] [--devices N] [--max-memory GB]`: train every
+point x seed with shared stages and grouped compiles (`msmar_jax.runs.sweep`), choose
+the best point on validation keys, report it on test keys, and write sweep.md/.csv/.json
+and a plot into --out."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+
+from msmar_jax.cli import int_in
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"{value} must be a positive number")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from msmar_jax.runs.evaluate import METRICS
+
+    parser.add_argument("config", type=pathlib.Path, help="TOML config (the base of every point)")
+    parser.add_argument("--profile", default=None, help="a [profiles.NAME] table: quick, full")
+    parser.add_argument(
+        "--grid",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,...",
+        help="values of one config key; several --grid give their product",
+    )
+    parser.add_argument(
+        "--random",
+        type=int_in(0, 100_001),
+        default=0,
+        metavar="N",
+        help="N random points of the --space dimensions (with every grid point)",
+    )
+    parser.add_argument(
+        "--space",
+        action="append",
+        default=[],
+        metavar="KEY=log:LO:HI|lin:LO:HI|choice:A,B",
+        help="a dimension of the random search",
+    )
+    parser.add_argument(
+        "--sample-seed",
+        type=int_in(0, 2**31),
+        default=0,
+        help="the key of the random search's draws (default 0)",
+    )
+    parser.add_argument(
+        "--seeds",
+        type=int_in(1, 4097),
+        default=None,
+        help="seeds per point (default the config's seeds)",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key for every point",
+    )
+    parser.add_argument(
+        "--metric",
+        choices=METRICS,
+        default="reach_avoid_rate",
+        help="what chooses the best point, on validation keys",
+    )
+    parser.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=pathlib.Path("runs/sweep"),
+        help="sweep folder (default runs/sweep)",
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the sweep in --out (same arguments)"
+    )
+    parser.add_argument(
+        "--engine",
+        choices=("local", "ray"),
+        default="local",
+        help="local: this process; ray: Ray tasks (a cluster with --address)",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster: auto or HOST:PORT (default: start a local one)",
+    )
+    parser.add_argument(
+        "--devices",
+        type=int_in(1, 4097),
+        default=1,
+        help="shard each unit's runs over this many JAX devices (default 1)",
+    )
+    parser.add_argument(
+        "--max-memory",
+        type=_positive_float,
+        default=None,
+        metavar="GB",
+        help="memory a unit may plan to use (default 80%% of what is free)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _force_host_devices(n: int) -> None:
+    """On a CPU, N host devices need an XLA flag before JAX starts its backend."""
+    from jax._src import xla_bridge
+
+    flag = "--xla_force_host_platform_device_count"
+    if n > 1 and flag not in os.environ.get("XLA_FLAGS", ""):
+        if not xla_bridge.backends_are_initialized():
+            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}={n}".strip()
+
+
+def run(args) -> int:
+    import jax
+
+    _force_host_devices(args.devices)
+    from msmar_jax.cli import sweep_plots
+    from msmar_jax.runs import config, engines, sweep
+
+    grids = [sweep.parse_grid(g) for g in args.grid]
+    spaces = [sweep.parse_space(s) for s in args.space]
+    if not grids and not spaces:
+        raise config.ConfigError("give at least one --grid KEY=V1,V2 or --random N --space ...")
+    overrides = sweep.grid_points(grids, spaces, args.random, args.sample_seed)
+    seeds = args.seeds or config.load(args.config, args.profile, args.set).seeds
+    points = sweep.resolve_points(args.config, args.profile, args.set, overrides, seeds)
+    if args.devices > len(jax.devices()):
+        jax_devices = len(jax.devices())
+        raise config.ConfigError(f"--devices {args.devices}: JAX sees {jax_devices} device(s); "
+                                 "on a CPU set XLA_FLAGS=--xla_force_host_platform_device_count=N "
+                                 "before anything starts JAX")  # fmt: skip
+    options = sweep.SweepOptions(seeds=seeds, metric=args.metric, devices=args.devices,
+                                 max_memory=args.max_memory * 2**30 if args.max_memory else None,
+                                 progress=not args.quiet)  # fmt: skip
+    from msmar_jax.runs import run_io
+
+    with run_io.RunLock(args.out):
+        s = sweep.Sweep(args.out, points, options)
+        if not args.quiet:
+            print(f"msmar sweep: {len(points)} points x {seeds} seeds = {len(s.runs)} runs, "
+                  f"engine {args.engine}, {args.devices} device(s) -> {args.out}",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        engine = engines.make(args.engine, args.address, progress=not args.quiet)
+        try:
+            result = s.run(engine, resume=args.resume)
+        finally:
+            engine.close()
+    plot = sweep_plots.plot_sweep(result, [g[0] for g in grids], args.out)
+    print(pathlib.Path(args.out / "sweep.md").read_text())
+    print(
+        f"wrote {args.out / 'sweep.md'}, sweep.csv, sweep.json" + (f", {plot.name}" if plot else "")
+    )
+    return 0

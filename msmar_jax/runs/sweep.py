@@ -1,0 +1,573 @@
+"""Sweeps (DESIGN.md §3.5, §4 `msmar sweep`): points of a grid or a random search x seeds,
+trained as few compiled calls as the configs allow, evaluated on validation keys, the
+best point reported on test keys.
+
+A *run* is (point, seed). For each stage in turn:
+- runs whose configs agree on every key the stage's result depends on (its `keys` and
+  the earlier stages', `Stage.keys`) and have the same seed share ONE training of the
+  stage (*stage sharing*: an epsilon grid does not retrain stages 1 and 2);
+- the distinct trainings are grouped by *static signature* (those keys without the
+  traced ones, `Stage.traced`, plus the facts a stage derives from traced values,
+  `Stage.static`): a group is one compiled function for all its runs, each run with its
+  own seed and traced hyper values (`RunSpec.of_configs`);
+- a group larger than the memory allows (`memory` of the stage x runs, `--max-memory`)
+  is cut into slices; each slice is a *unit*, the thing an engine runs: a `Trainer` over
+  that one stage in its own directory `units/<id>/` (checkpoints, metrics.jsonl), so an
+  interrupted sweep resumes each unfinished unit from its checkpoint, and a unit whose
+  results exist is never run again.
+Results are stored per training (`results/<stage>/<id>.msgpack`, atomically); the
+evaluation is a unit too (`results/validation/`, `results/test/`), per static group of
+the whole config. Engines (`engines.py`) only run units: locally one after another, or
+as Ray tasks on a cluster; both write the same files."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import pathlib
+import sys
+import time
+import tomllib
+
+import jax
+import numpy as np
+from flax import serialization
+
+from msmar_jax import methods
+from msmar_jax.runs import config, evaluate, memory, run_io, spec
+from msmar_jax.runs.config import ConfigError
+
+SPACE_KINDS = ("log", "lin", "choice")
+PLAN_FILE = "sweep_plan.json"
+STREAM_VALIDATION, STREAM_TEST = "validation", "test"
+
+
+# ------------------------------------------------------------------ the points
+
+
+def split_values(text: str) -> list[str]:
+    """`V1,V2,...` split at the commas outside brackets and quotes ([64, 64],"a,b")."""
+    out, depth, quote, cur = [], 0, None, ""
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "[":
+            depth += 1
+        elif ch == "]":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append(cur.strip())
+            cur = ""
+            continue
+        cur += ch
+    out.append(cur.strip())
+    return out
+
+
+def _key_value(text: str, flag: str) -> tuple[str, str]:
+    key, sep, rest = text.partition("=")
+    key = key.strip()
+    parts = key.split(".")
+    if not sep or not all(p and p.replace("_", "").isalnum() for p in parts):
+        raise ConfigError(f"{flag} {config.show(text)}: expected KEY=... with KEY like "
+                          "recovery.bc_weight")  # fmt: skip
+    if key in ("seeds", "method"):
+        raise ConfigError(f"{flag} {config.show(text)}: {key} cannot be swept (use --seeds; "
+                          "one method per sweep)")  # fmt: skip
+    return key, rest
+
+
+def parse_grid(text: str) -> tuple[str, list[str]]:
+    """`KEY=V1,V2,...` -> (KEY, [V1, V2, ...]) (each value a TOML value, as for --set)."""
+    key, rest = _key_value(text, "--grid")
+    values = split_values(rest)
+    if not rest.strip() or any(not v for v in values):
+        raise ConfigError(f"--grid {config.show(text)}: expected KEY=V1,V2,... (no empty value)")
+    if len(set(values)) != len(values):
+        raise ConfigError(f"--grid {config.show(text)}: a value is repeated")
+    return key, values
+
+
+@dataclasses.dataclass(frozen=True)
+class Space:
+    """One dimension of a random search: log-uniform or uniform in [lo, hi], or a choice."""
+
+    key: str
+    kind: str
+    lo: float = 0.0
+    hi: float = 0.0
+    choices: tuple[str, ...] = ()
+
+    def draw(self, u: float) -> str:
+        """The value (TOML text) at the uniform draw u in [0, 1)."""
+        if self.kind == "choice":
+            return self.choices[min(int(u * len(self.choices)), len(self.choices) - 1)]
+        if self.kind == "log":
+            value = math.exp(math.log(self.lo) + u * (math.log(self.hi) - math.log(self.lo)))
+        else:
+            value = self.lo + u * (self.hi - self.lo)
+        return repr(float(f"{value:.6g}"))
+
+
+def parse_space(text: str) -> Space:
+    """`KEY=log:LO:HI`, `KEY=lin:LO:HI` or `KEY=choice:A,B,...`."""
+    key, rest = _key_value(text, "--space")
+    kind, _, spec_text = rest.partition(":")
+    where = f"--space {config.show(text)}"
+    if kind not in SPACE_KINDS:
+        raise ConfigError(f"{where}: expected KEY=log:LO:HI, KEY=lin:LO:HI or KEY=choice:A,B")
+    if kind == "choice":
+        choices = split_values(spec_text)
+        if not spec_text.strip() or any(not c for c in choices):
+            raise ConfigError(f"{where}: expected choice:A,B,... (no empty choice)")
+        return Space(key, kind, choices=tuple(choices))
+    bounds = spec_text.split(":")
+    try:
+        lo, hi = (float(b) for b in bounds)
+    except ValueError:
+        raise ConfigError(f"{where}: expected {kind}:LO:HI with two numbers") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ConfigError(f"{where}: needs finite LO < HI")
+    if kind == "log" and lo <= 0:
+        raise ConfigError(f"{where}: log needs 0 < LO")
+    return Space(key, kind, lo, hi)
+
+
+def grid_points(grids: list[tuple[str, list[str]]], spaces: list[Space], n_random: int,
+                sample_seed: int = 0) -> list[tuple[tuple[str, str], ...]]:  # fmt: skip
+    """The overrides ((key, value text), ...) of every point: the product of the grids,
+    each combined with `n_random` draws of the spaces (uniform draws from the key
+    PRNGKey(sample_seed): the same points every time)."""
+    keys = [k for k, _ in grids] + [s.key for s in spaces]
+    if len(set(keys)) != len(keys):
+        dup = next(k for k in keys if keys.count(k) > 1)
+        raise ConfigError(f"--grid/--space: key {dup} is given twice")
+    if spaces and n_random < 1:
+        raise ConfigError("--space needs --random N (N >= 1 points to draw)")
+    if n_random and not spaces:
+        raise ConfigError("--random N needs at least one --space KEY=...")
+    product = list(itertools.product(*[[(k, v) for v in vals] for k, vals in grids]))
+    if not spaces:
+        return [tuple(p) for p in product]
+    u = np.asarray(jax.random.uniform(jax.random.PRNGKey(sample_seed), (n_random, len(spaces))))
+    draws = [tuple((s.key, s.draw(float(u[i, j]))) for j, s in enumerate(spaces))
+             for i in range(n_random)]  # fmt: skip
+    return [tuple(p) + d for p in product for d in draws]
+
+
+@dataclasses.dataclass(frozen=True)
+class Point:
+    index: int
+    overrides: tuple[tuple[str, str], ...]
+    cfg: object
+
+    @property
+    def label(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in self.overrides) or "(base config)"
+
+
+def resolve_points(path, profile, sets, overrides_list, seeds: int) -> list[Point]:
+    """Every point's config: the file, its profile, --set, then the point's values and
+    seeds; any bad key or value is a ConfigError naming it."""
+    data = config.read_toml(path)
+    points = []
+    for i, overrides in enumerate(overrides_list):
+        point_sets = [*sets, *(f"{k}={v}" for k, v in overrides), f"seeds={seeds}"]
+        where = str(path) if not overrides else f"{path} (point {' '.join(point_sets)})"
+        try:
+            cfg = config.resolve(data, str(path), profile, point_sets)
+        except ConfigError as exc:
+            if overrides:
+                raise ConfigError(f"{exc} [sweep point {i}: {where}]") from None
+            raise
+        points.append(Point(i, tuple(overrides), cfg))
+    if len({p.cfg.method for p in points}) > 1:
+        raise ConfigError("--grid/--space: every point must have the same method")
+    return points
+
+
+# ----------------------------------------------------- identities and signatures
+
+
+def flat(cfg) -> dict:
+    """The config as {dotted key: value} (lists as tuples)."""
+
+    def walk(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from walk(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}", tuple(v) if isinstance(v, list) else v
+
+    return dict(walk(config.to_dict(cfg)))
+
+
+def _under(key: str, tables) -> bool:
+    return any(key == t or key.startswith(t + ".") for t in tables)
+
+
+def stage_keys(method, upto: int) -> set[str]:
+    """Top-level keys the result of stage `upto` depends on (its and earlier stages')."""
+    return {"method"} | {k for s in method.stages[: upto + 1] for k in s.keys}
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def identity(method, cfg, seed: int, upto: int) -> str:
+    """Which training of stage `upto` a run needs: equal for runs that share it."""
+    keys = stage_keys(method, upto)
+    return _digest([seed, sorted((k, v) for k, v in flat(cfg).items() if k.split(".")[0] in keys)])
+
+
+def signature(method, cfg, upto: int | None = None) -> str:
+    """The static part of a config for stage `upto` (None: the whole config without the
+    stages' static facts, which are about training: the evaluation's): runs with equal
+    signatures share one compiled function."""
+    stages = () if upto is None else method.stages[: upto + 1]
+    keys = None if upto is None else stage_keys(method, upto)
+    items = sorted(
+        (k, v) for k, v in flat(cfg).items()
+        if (keys is None or k.split(".")[0] in keys) and not _under(k, method.traced)
+        and k != "seeds"
+    )  # fmt: skip
+    return _digest([items, [list(s.static(cfg)) for s in stages]])
+
+
+# ------------------------------------------------------------- results store
+
+
+def _save_tree(path: pathlib.Path, tree) -> None:
+    """One training's result: msgpack bytes with their sha256, written atomically."""
+    data = serialization.to_bytes(jax.device_get(tree))
+    blob = serialization.msgpack_serialize({"sha256": hashlib.sha256(data).hexdigest(),
+                                            "tree": data})  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(blob)
+    tmp.replace(path)
+
+
+def _load_tree(path: pathlib.Path, target):
+    def damaged(why: str):
+        return run_io.integrity.DamagedFile(
+            f"{path}: damaged result file ({why}); delete it to train that run again"
+        )
+
+    try:
+        blob = serialization.msgpack_restore(path.read_bytes())
+        data = blob["tree"]
+    except Exception as exc:  # msgpack raises many types on damaged bytes
+        raise damaged(type(exc).__name__) from exc
+    if hashlib.sha256(data).hexdigest() != blob.get("sha256"):
+        raise damaged("content hash mismatch")
+    try:
+        return serialization.from_bytes(target, data)
+    except Exception as exc:
+        raise damaged(f"does not match the config: {type(exc).__name__}") from exc
+
+
+def one_result(stage, cfg):
+    """Shapes of one run's result of `stage` (the store's restore target)."""
+    return jax.tree.map(
+        lambda a: np.zeros(a.shape[1:], a.dtype), spec.abstract_result(stage, cfg, 1)
+    )
+
+
+# ----------------------------------------------------------------------- units
+
+
+def memory_slices(n: int, per_run: int, limit: float, devices: int, what: str) -> list[int]:
+    """Sizes of the slices a group of n runs is cut into so that each fits `limit`
+    bytes; a slice is a multiple of the device count where it can be. ConfigError (one
+    line, naming the need) when a single run does not fit."""
+    if per_run > limit:
+        raise ConfigError(f"{what}: one run needs {memory.gib(per_run)}, more than the "
+                          f"memory limit {memory.gib(int(limit))} (--max-memory)")  # fmt: skip
+    k = min(n, int(limit // per_run))
+    if k >= devices:
+        k -= k % devices
+    sizes = [k] * (n // k)
+    if n % k:
+        sizes.append(n % k)
+    return sizes
+
+
+def unit_task(kind: str, stage: str | None, runs: list, points: dict, out: pathlib.Path,
+              devices: int, inputs: dict | None = None, **extra) -> dict:  # fmt: skip
+    """The description of one unit an engine runs (plain data: picklable for Ray)."""
+    ids = [r["id"] for r in runs]
+    uid = f"{kind}-{stage or 'eval'}-{_digest(ids)}"
+    return {
+        "kind": kind, "stage": stage, "id": uid, "runs": runs,
+        "configs": {str(i): config.dumps(points[i].cfg) for i in {r["point"] for r in runs}},
+        "dir": str(out / "units" / uid), "devices": devices, "inputs": inputs or {}, **extra,
+    }  # fmt: skip
+
+
+def _configs(task: dict) -> list:
+    cache = {i: config.resolve(tomllib.loads(t), "sweep unit") for i, t in task["configs"].items()}
+    return [cache[str(r["point"])] for r in task["runs"]]
+
+
+def _pad(n: int, devices: int) -> int:
+    return (-n) % devices if devices > 1 and n >= devices else 0
+
+
+def run_unit(task: dict, progress: bool = False) -> dict:
+    """Run one unit (in this process: the local engine, or a Ray worker): train its
+    stage for its runs (resuming from its own checkpoints), or evaluate them. Returns
+    plain host data: per-run results, metrics rows, timings."""
+    from msmar_jax.runs import trainer
+
+    t0 = time.perf_counter()
+    cfgs = _configs(task)
+    cfg = cfgs[0]
+    method = methods.get(cfg.method)
+    seeds = [r["seed"] for r in task["runs"]]
+    devices = task["devices"]
+    pad = _pad(len(seeds), devices)
+    mesh = spec.runs_mesh(devices) if devices > 1 and len(seeds) >= devices else None
+    cfgs, seeds = cfgs + [cfgs[-1]] * pad, seeds + [seeds[-1]] * pad
+    runs = spec.RunSpec.of_configs(method, cfgs, seeds, cfg.runs_axis)
+    runs = dataclasses.replace(runs, mesh=mesh, pad=pad)
+    inputs = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]),
+                          task["inputs"])  # fmt: skip
+    n = len(task["runs"])
+    if task["kind"] == "evaluate":
+        per_run = evaluate.evaluate_policy(
+            method, cfg, inputs, runs.hyper, method.main, episodes=task["episodes"],
+            stream=task["stream"], axis=cfg.runs_axis,
+        )[:n]  # fmt: skip
+        return {"id": task["id"], "per_run": per_run, "wall_s": time.perf_counter() - t0,
+                "compile_s": {}}  # fmt: skip
+    unit_dir = pathlib.Path(task["dir"])
+    t = trainer.Trainer(cfg, unit_dir, progress=progress, runs=runs, stages=(task["stage"],),
+                        inputs=runs.place(jax.tree.map(np.asarray, inputs)))  # fmt: skip
+    resume = bool(trainer.checkpoint_steps(t.ckpt_dir))
+    out = t.run(resume=resume)
+    result = jax.device_get(runs.real(out["results"][task["stage"]]))
+    summary = out["summaries"].get(method.stage(task["stage"]).summary_key or "")
+    return {
+        "id": task["id"], "results": [jax.tree.map(lambda a, i=i: a[i], result) for i in range(n)],
+        "rows": out["rows"], "summary": summary, "wall_s": time.perf_counter() - t0,
+        "compile_s": t.compile_s, "resumed": resume, "padded": pad,
+    }  # fmt: skip
+
+
+# ---------------------------------------------------------------------- driver
+
+
+@dataclasses.dataclass
+class SweepOptions:
+    seeds: int
+    metric: str = "reach_avoid_rate"
+    devices: int = 1
+    max_memory: float | None = None  # bytes; None: memory.FRACTION of what is available
+    progress: bool = True
+
+
+class Sweep:
+    """Plans and runs a sweep in `out` with an engine (`engines.LocalEngine`,
+    `engines.RayEngine`)."""
+
+    def __init__(self, out, points: list[Point], options: SweepOptions):
+        self.out = pathlib.Path(out).resolve()
+        self.points, self.opt = points, options
+        self.method = methods.get(points[0].cfg.method)
+        self.runs = [(p, s) for p in points for s in range(options.seeds)]
+        have = memory.available_bytes()
+        self.limit = options.max_memory or (memory.FRACTION * have if have else float("inf"))
+        self.log: list[str] = []
+        self.units: list[dict] = []  # what each unit did (wall, compile, runs, resumed)
+        self.sharing: dict[str, dict] = {}
+
+    # ------------------------------------------------------------ planning
+    def plan_record(self) -> dict:
+        return {
+            "method": self.method.name, "seeds": self.opt.seeds, "metric": self.opt.metric,
+            "points": [{"index": p.index, "overrides": [list(o) for o in p.overrides],
+                        "config": _digest(config.dumps(p.cfg))} for p in self.points],
+        }  # fmt: skip
+
+    def check_plan(self, resume: bool) -> None:
+        """A new sweep needs an empty --out; --resume needs the same points."""
+        path = self.out / PLAN_FILE
+        mine = self.plan_record()
+        if path.exists():
+            if not resume:
+                raise ConfigError(f"{self.out}: holds a sweep already; pass --resume to "
+                                  "continue it, or choose another --out")  # fmt: skip
+            try:
+                saved = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise run_io.integrity.DamagedFile(f"{path}: unreadable ({exc})") from None
+            if saved != mine:
+                raise ConfigError(
+                    f"{path}: --resume with other points, seeds or metric than "
+                    "the sweep in this folder; resume with the same options"
+                )
+        elif resume and (self.out / "units").exists():
+            raise run_io.integrity.DamagedFile(f"{path}: missing; not a sweep folder")
+        run_io.write_json_atomic(path, mine)
+
+    def _result_path(self, stage: str, ident: str) -> pathlib.Path:
+        return self.out / "results" / stage / f"{ident}.msgpack"
+
+    def stage_units(self, i: int) -> list[dict]:
+        """The units still to run for stage i (trainings without a stored result)."""
+        stage = self.method.stages[i]
+        needed: dict[str, tuple] = {}
+        for p, seed in self.runs:
+            needed.setdefault(identity(self.method, p.cfg, seed, i), (p, seed))
+        self.sharing[stage.name] = {"runs": len(self.runs), "trainings": len(needed)}
+        todo = {k: v for k, v in needed.items() if not self._result_path(stage.name, k).exists()}
+        groups: dict[str, list] = {}
+        for ident, (p, seed) in todo.items():
+            groups.setdefault(signature(self.method, p.cfg, i), []).append((ident, p, seed))
+        tasks = []
+        for members in groups.values():
+            cfg = members[0][1].cfg
+            per_run = (
+                stage.memory(cfg, 1) + memory.tree_bytes(run_io.abstract_params(cfg)) // cfg.seeds
+            )
+            sizes = memory_slices(len(members), per_run, self.limit, self.opt.devices,
+                                  f"stage {stage.name}")  # fmt: skip
+            start = 0
+            for size in sizes:
+                part = members[start : start + size]
+                start += size
+                runs = [{"id": ident, "point": p.index, "seed": seed} for ident, p, seed in part]
+                inputs = {name: self._stacked(name, [(p, seed) for _, p, seed in part])
+                          for name in stage.reads}  # fmt: skip
+                tasks.append(unit_task("train", stage.name, runs, self._points(), self.out,
+                                       self.opt.devices, inputs))  # fmt: skip
+        return tasks
+
+    def _points(self) -> dict:
+        return {p.index: p for p in self.points}
+
+    def _stacked(self, stage_name: str, runs: list) -> object:
+        """The stored results [R] of `stage_name` for the runs (point, seed)."""
+        i = [s.name for s in self.method.stages].index(stage_name)
+        stage = self.method.stages[i]
+        trees = []
+        for p, seed in runs:
+            path = self._result_path(stage_name, identity(self.method, p.cfg, seed, i))
+            trees.append(_load_tree(path, one_result(stage, p.cfg)))
+        return jax.tree.map(lambda *a: np.stack(a), *trees)
+
+    def _params(self, runs: list) -> dict:
+        return {s.name: self._stacked(s.name, runs) for s in self.method.stages}
+
+    def _eval_path(self, stream: str, p: Point, seed: int, episodes: int) -> pathlib.Path:
+        last = len(self.method.stages) - 1
+        ident = _digest([identity(self.method, p.cfg, seed, last), flat(p.cfg), episodes])
+        return self.out / "results" / stream / f"{ident}.json"
+
+    def eval_units(self, stream: str, runs: list) -> list[dict]:
+        groups: dict[str, list] = {}
+        for p, seed in runs:
+            episodes = p.cfg.eval_episodes
+            if not self._eval_path(stream, p, seed, episodes).exists():
+                groups.setdefault(signature(self.method, p.cfg), []).append((p, seed))
+        tasks = []
+        for members in groups.values():
+            cfg = members[0][0].cfg
+            per_run = memory.evaluation_bytes(cfg, runs=1) + memory.tree_bytes(
+                run_io.abstract_params(cfg)) // cfg.seeds  # fmt: skip
+            start = 0
+            for size in memory_slices(len(members), per_run, self.limit, self.opt.devices,
+                                      "the evaluation"):  # fmt: skip
+                part = members[start : start + size]
+                start += size
+                runs_ = [{"id": self._eval_path(stream, p, s, p.cfg.eval_episodes).stem,
+                          "point": p.index, "seed": s} for p, s in part]  # fmt: skip
+                tasks.append(unit_task("evaluate", None, runs_, self._points(), self.out, 1,
+                                       self._params(part), stream=stream,
+                                       episodes=cfg.eval_episodes))  # fmt: skip
+        return tasks
+
+    # ---------------------------------------------------------------- running
+    def _say(self, text: str) -> None:
+        self.log.append(text)
+        if self.opt.progress:
+            print(f"msmar sweep: {text}", file=sys.stderr, flush=True)
+
+    def _run_units(self, engine, tasks: list[dict], what: str) -> list[dict]:
+        outs = []
+        total_steps = sum(self._unit_steps(t) for t in tasks)
+        done_steps, t0 = 0, time.perf_counter()
+        for k, (task, out) in enumerate(engine.map(tasks), 1):
+            outs.append((task, out))
+            self._store(task, out)
+            done_steps += self._unit_steps(task)
+            wall = time.perf_counter() - t0
+            rate = done_steps / wall if wall > 0 else 0.0
+            eta = (total_steps - done_steps) / rate if rate > 0 else 0.0
+            compile_s = sum(out["compile_s"].values())
+            self.units.append({
+                "unit": task["id"], "kind": task["kind"], "stage": task["stage"],
+                "runs": len(task["runs"]), "wall_s": round(out["wall_s"], 2),
+                "compile_s": round(compile_s, 2), "resumed": out.get("resumed", False),
+            })  # fmt: skip
+            steps = f", {rate:,.0f} env steps/s, eta {eta:,.0f} s" if total_steps else ""
+            self._say(f"{what} unit {k}/{len(tasks)} ({len(task['runs'])} runs) done in "
+                      f"{out['wall_s']:.1f} s (compile {compile_s:.1f} s){steps}")  # fmt: skip
+        return outs
+
+    def _unit_steps(self, task: dict) -> int:
+        if task["kind"] != "train":
+            return 0
+        cfg = self.points[task["runs"][0]["point"]].cfg
+        stage = self.method.stage(task["stage"])
+        chunks = sum(b.chunks for b in stage.blocks(cfg))
+        return len(task["runs"]) * chunks * stage.env_steps(cfg)
+
+    def _store(self, task: dict, out: dict) -> None:
+        if task["kind"] == "train":
+            d = pathlib.Path(task["dir"])
+            run_io.write_json_atomic(d / "unit.json", {
+                "stage": task["stage"], "runs": task["runs"], "wall_s": out["wall_s"],
+                "compile_s": out["compile_s"], "summary": out["summary"],
+            })  # fmt: skip
+            for r, tree in zip(task["runs"], out["results"], strict=True):
+                _save_tree(self._result_path(task["stage"], r["id"]), tree)
+        else:
+            for r, agg in zip(task["runs"], out["per_run"], strict=True):
+                run_io.write_json_atomic(self.out / "results" / task["stream"] / f"{r['id']}.json",
+                                         agg)  # fmt: skip
+
+    def _aggregates(self, stream: str, p: Point) -> list[dict]:
+        out = []
+        for seed in range(self.opt.seeds):
+            path = self._eval_path(stream, p, seed, p.cfg.eval_episodes)
+            out.append(json.loads(path.read_text()))
+        return out
+
+    def run(self, engine, resume: bool = False) -> dict:
+        from msmar_jax.runs import sweep_report
+
+        self.check_plan(resume)
+        t0 = time.perf_counter()
+        for i, stage in enumerate(self.method.stages):
+            tasks = self.stage_units(i)
+            share = self.sharing[stage.name]
+            self._say(f"stage {stage.name}: {share['trainings']} trainings for "
+                      f"{share['runs']} runs, {len(tasks)} units to run")  # fmt: skip
+            self._run_units(engine, tasks, f"stage {stage.name}")
+        self._run_units(engine, self.eval_units(STREAM_VALIDATION, self.runs), "validation")
+        per_point = {p.index: self._aggregates(STREAM_VALIDATION, p) for p in self.points}
+        best = sweep_report.best_point(self.points, per_point, self.opt.metric)
+        best_runs = [(self.points[best], s) for s in range(self.opt.seeds)]
+        self._run_units(engine, self.eval_units(STREAM_TEST, best_runs), "test (best point)")
+        test = self._aggregates(STREAM_TEST, self.points[best])
+        result = sweep_report.build(self, per_point, best, test, time.perf_counter() - t0)
+        sweep_report.write(self.out, result, self.points)
+        return result
