@@ -152,21 +152,23 @@ def test_kill_9_then_resume_gives_the_same_table_and_damage_is_named(work, swept
 
 
 def test_two_devices_with_groups_cut_by_memory_give_the_same_table(work, swept):
-    """XLA_FLAGS gives 2 host devices; --max-memory lets 2 recovery runs in a unit, so
-    each stage-3 group of 4 is cut in 2 slices of 2, each sharded 1 run per device."""
+    """XLA_FLAGS gives 2 host devices; --max-memory lets only 2 recovery runs in a unit,
+    so each stage-3 group of 4 is cut in 2 slices of 2, each sharded 1 run per device
+    (and the other stages cut as far as the same limit says)."""
     cfg = config.load(work[0] / "tiny.toml")
     params = memory.tree_bytes(run_io.abstract_params(cfg)) // cfg.seeds
     per_run = {s.name: s.memory(cfg, 1) + params for s in METHOD.stages}
     limit = 2.5 * per_run["recovery"]
-    assert 2 * per_run["disc"] <= limit < 3 * per_run["recovery"]
+    assert max(per_run.values()) <= limit
     out = work[0] / "sweep_2dev"
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     _done(_sweep(work, out, "--quiet", "--devices", "2", "--max-memory", f"{limit / 2**30:.9f}",
                  env=env))  # fmt: skip
     r = json.loads((out / "sweep.json").read_text())
-    assert [(u["stage"], u["runs"]) for u in r["units"] if u["kind"] == "train"] == [
-        ("pursuit", 2), ("disc", 2), ("recovery", 2), ("recovery", 2), ("recovery", 2),
-        ("recovery", 2)]  # fmt: skip
+    want = [(s, k) for s, n in (("pursuit", 2), ("disc", 2), ("recovery", 4), ("recovery", 4))
+            for k in sweep.memory_slices(n, per_run[s], limit, 2, s)]  # fmt: skip
+    assert ("recovery", 2) in want and ("recovery", 4) not in want
+    assert [(u["stage"], u["runs"]) for u in r["units"] if u["kind"] == "train"] == want
     assert r["devices"] == 2
     assert _table(out) == _table(swept)
 

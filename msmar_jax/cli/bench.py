@@ -64,7 +64,7 @@ def _evaders(text: str) -> tuple[str, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=("env", "train"), help="which benchmark")
+    parser.add_argument("what", choices=("env", "train", "sweep"), help="which benchmark")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--quick", action="store_true",
                         help="smoke run: batch 64, short chunks and budgets")  # fmt: skip
@@ -403,6 +403,19 @@ def _child_argv(args) -> list[str]:
 
 
 def run(args) -> int:
+    if args.what == "sweep":
+        from msmar_jax.cli import bench_sweep
+
+        if args.quick:
+            report = bench_sweep.bench_sweep(runs=(1, 2), device_runs=(2,), chunk_steps=10,
+                                             log=_log)  # fmt: skip
+        else:
+            report = bench_sweep.bench_sweep(log=_log)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            bench_sweep.print_table(report)
+        return 0
     if args.what == "train":
         from msmar_jax.cli import bench_train
 

@@ -107,14 +107,58 @@ def init(stage, cfg, spec: RunSpec):
 
 def chunk_fn(stage, cfg, learn: bool, axis: str, mesh: Mesh | None = None):
     """Jitted `fn(runner [R], frozen [R], hyper [R], env_params) -> (runner, metrics [R])`:
-    one chunk of every run (the runner is donated). With a mesh, each device runs its
-    own block of runs (`shard_map`: no communication; runs are independent)."""
-    fn = over_runs(stage.chunk(cfg, learn), (0, 0, 0, None), axis)
-    if mesh is not None:
-        runs = P(RUNS)
-        fn = jax.shard_map(fn, mesh=mesh, in_specs=(runs, runs, runs, P()),
-                           out_specs=(runs, runs), check_vma=False)  # fmt: skip
-    return jax.jit(fn, donate_argnums=0)
+    one chunk of every run (the runner is donated). With a mesh: `PerDevice`, each
+    device running its own block of runs."""
+    fn = jax.jit(over_runs(stage.chunk(cfg, learn), (0, 0, 0, None), axis), donate_argnums=0)
+    return fn if mesh is None else PerDevice(fn, mesh)
+
+
+class PerDevice:
+    """A jitted function of arrays [R, ...] run on a 1-D "runs" mesh: the arguments are
+    laid out as `NamedSharding(mesh, P("runs"))` (the last argument, env params, is
+    replicated), each device runs the same jitted program on its own block of runs
+    (dispatched asynchronously, so the devices run at once) and the outputs are the
+    blocks joined, without a copy, into arrays with that sharding again. Runs are
+    independent, so nothing is communicated, and each block's numbers are bitwise those
+    of the same runs on one device (`shard_map` was 1 ulp off in the discriminator's
+    rollouts on this CPU: XLA compiles its partitioned body differently). The price: one
+    compile per device."""
+
+    def __init__(self, jitted, mesh: Mesh):
+        self.jitted, self.mesh = jitted, mesh
+        self.devices = list(mesh.devices.flat)
+        self.sharding = NamedSharding(mesh, P(RUNS))
+        self.compiled: list | None = None
+
+    def _blocks(self, args) -> list[tuple]:
+        *runs, shared = args
+        runs = jax.device_put(runs, self.sharding)
+        per = []
+        for dev in self.devices:
+            local = jax.tree.map(
+                lambda a, d=dev: next(s.data for s in a.addressable_shards if s.device == d), runs
+            )
+            per.append((*local, jax.device_put(shared, dev)))
+        return per
+
+    def lower(self, *args):
+        """Compile for every device (`fn.lower(*args).compile()`, as for a jit)."""
+        self.compiled = [self.jitted.lower(*b).compile() for b in self._blocks(args)]
+        return self
+
+    def compile(self):
+        return self
+
+    def __call__(self, *args):
+        blocks = self._blocks(args)
+        if self.compiled is None:
+            self.lower(*args)
+        outs = [c(*b) for c, b in zip(self.compiled, blocks, strict=True)]
+        return jax.tree.map(self._join, *outs)
+
+    def _join(self, *blocks):
+        shape = (sum(b.shape[0] for b in blocks), *blocks[0].shape[1:])
+        return jax.make_array_from_single_device_arrays(shape, self.sharding, list(blocks))
 
 
 def abstract_runner(stage, cfg, runs: int, sharding=None):
