@@ -11,8 +11,9 @@ $(VENV_STAMP): pyproject.toml
 
 install: $(VENV_STAMP)
 
+# two workers (compiles are single-threaded); a group's tests share one worker's fixtures
 test: $(VENV_STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest -n 2 --dist loadgroup tests
 
 lint: $(VENV_STAMP)
 	$(PY) -m ruff check .

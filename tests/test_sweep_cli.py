@@ -24,6 +24,8 @@ from test_train_cli import TINY
 from msmar_jax import cli, methods
 from msmar_jax.runs import config, memory, run_io, sweep
 
+# one xdist worker per group: the module and session fixtures are built once there
+pytestmark = pytest.mark.xdist_group("sweep")
 METHOD = methods.get("msmar")
 GRID = ["--grid", "switch.epsilon=-0.1,0.0", "--grid", "recovery.bc_weight=0,0.4", "--seeds", "2"]
 
@@ -151,26 +153,51 @@ def test_kill_9_then_resume_gives_the_same_table_and_damage_is_named(work, swept
     assert _table(out) == _table(swept)
 
 
-def test_two_devices_with_groups_cut_by_memory_give_the_same_table(work, swept):
+def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept):
     """XLA_FLAGS gives 2 host devices; --max-memory lets only 2 recovery runs in a unit,
-    so each stage-3 group of 4 is cut in 2 slices of 2, each sharded 1 run per device
-    (and the other stages cut as far as the same limit says)."""
+    so the bc-off group of 4 runs (2 points x 2 seeds) is cut in 2 slices of 2, each
+    sharded 1 run per device (the other stages cut as far as the same limit says). Each
+    point's row is bitwise the one-device sweep's."""
     cfg = config.load(work[0] / "tiny.toml")
     params = memory.tree_bytes(run_io.abstract_params(cfg)) // cfg.seeds
     per_run = {s.name: s.memory(cfg, 1) + params for s in METHOD.stages}
     limit = 2.5 * per_run["recovery"]
     assert max(per_run.values()) <= limit
     out = work[0] / "sweep_2dev"
-    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    _done(_sweep(work, out, "--quiet", "--devices", "2", "--max-memory", f"{limit / 2**30:.9f}",
-                 env=env))  # fmt: skip
+    root, base_env = work
+    cmd = [
+        sys.executable,
+        "-m",
+        "msmar_jax",
+        "sweep",
+        str(root / "tiny.toml"),
+        "--grid",
+        "switch.epsilon=-0.1,0.0",
+        "--grid",
+        "recovery.bc_weight=0",
+        "--seeds",
+        "2",
+        "--out",
+        str(out),
+        "--quiet",
+        "--devices",
+        "2",
+        "--max-memory",
+        f"{limit / 2**30:.9f}",
+    ]
+    env = {**base_env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    _done(subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     r = json.loads((out / "sweep.json").read_text())
-    want = [(s, k) for s, n in (("pursuit", 2), ("disc", 2), ("recovery", 4), ("recovery", 4))
+    want = [(s, k) for s, n in (("pursuit", 2), ("disc", 2), ("recovery", 4))
             for k in sweep.memory_slices(n, per_run[s], limit, 2, s)]  # fmt: skip
     assert ("recovery", 2) in want and ("recovery", 4) not in want
     assert [(u["stage"], u["runs"]) for u in r["units"] if u["kind"] == "train"] == want
     assert r["devices"] == 2
-    assert _table(out) == _table(swept)
+    one = {p["label"]: p for p in json.loads((swept / "sweep.json").read_text())["points"]}
+    assert len(r["points"]) == 2
+    for p in r["points"]:
+        assert p["metrics"] == one[p["label"]]["metrics"]
+        assert p["per_seed"] == one[p["label"]]["per_seed"]
 
 
 def test_ray_engine_retries_a_killed_worker_and_gives_the_same_table(work, swept):

@@ -21,6 +21,8 @@ from msmar_jax import cli, methods
 from msmar_jax.cli import train as train_cmd
 from msmar_jax.runs import checkpoint, config, evaluate, integrity, memory, run_io, spec, trainer
 
+# one xdist worker per group: the module and session fixtures are built once there
+pytestmark = pytest.mark.xdist_group("train")
 METHOD = methods.get("msmar")
 
 TINY = """

@@ -44,7 +44,7 @@ def worker(stage: str, runs: int, chunks: int, chunk_steps: int, devices: int) -
     sizes = sweep.memory_slices(runs, per_run, limit, devices, f"stage {stage}")
     mesh = spec.runs_mesh(devices)
     compiled, compile_s, wall, env_steps, updates, first = {}, 0.0, 0.0, 0, 0, 0
-    for k, size in enumerate(sizes):
+    for size in sizes:
         seeds = list(range(first, first + size))
         first += size
         cfgs = [dataclasses.replace(cfg, seeds=1)] * size
@@ -70,7 +70,8 @@ def worker(stage: str, runs: int, chunks: int, chunk_steps: int, devices: int) -
         del runner, frozen
     return {
         "stage": stage, "runs": runs, "devices": devices, "slices": sizes,
-        "compiles": len(compiled), "compile_s": round(compile_s, 1),
+        "compiles": sum(devices if mesh is not None and k >= devices else 1 for k in compiled),
+        "compile_s": round(compile_s, 1),
         "run_env_steps_per_s": env_steps / wall, "seed_updates_per_s": updates / wall,
         "memory_per_run_mb": per_run / 2**20,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -105,8 +106,10 @@ def bench_sweep(runs=RUNS, device_runs=DEVICE_RUNS, chunks: int = 1, chunk_steps
 def print_table(report: dict) -> None:
     print(f"machine: {report['machine']}; {report['chunks']} learning chunk(s) of "
           f"{report['chunk_steps']} steps per slice, default config, runs_axis map")  # fmt: skip
-    print(f"{'stage':>9} {'runs':>4} {'dev':>3} {'slices':>14} {'compiles':>8} {'compile s':>9} "
-          f"{'runs x env steps/s':>18} {'seed-updates/s':>14} {'MB/run':>7} {'peak MB':>8}")  # fmt: skip
+    head = (f"{'stage':>9} {'runs':>4} {'dev':>3} {'slices':>14} {'compiles':>8} "
+            f"{'compile s':>9} {'runs x env steps/s':>18} {'seed-updates/s':>14} "
+            f"{'MB/run':>7} {'peak MB':>8}")  # fmt: skip
+    print(head)
     for r in report["results"]:
         sl = ",".join(map(str, r["slices"]))
         print(f"{r['stage']:>9} {r['runs']:>4} {r['devices']:>3} {sl:>14} {r['compiles']:>8} "
