@@ -85,7 +85,10 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
     """Train `chunks` learning chunks of 100 steps of the default config's `stage` for
     `seeds` seeds, through the same stage objects and compiled chunk as `msmar train`
     (`runs.spec.chunk_fn`), the runs mapped as `axis` ("vmap" or "map"); the stages it
-    reads are freshly initialised (the timing does not depend on what they learnt)."""
+    reads are freshly initialised (the timing does not depend on what they learnt).
+    Beside the peak RSS: the stage's memory estimate (`Stage.memory`, what `msmar train`
+    checks) and the temporaries XLA allocates inside the compiled chunk (a copy of the
+    runners there shows up in `xla_temp_mb`)."""
     jax = _quiet_imports()
 
     from msmar_jax import methods
@@ -105,6 +108,7 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
     t = time.perf_counter()
     compiled = fn.lower(runner, *args).compile()
     compile_s = time.perf_counter() - t
+    temp = compiled.memory_analysis().temp_size_in_bytes
     runner, m = compiled(runner, *args)
     jax.block_until_ready(m)
     before = int(runner.learner.updates.sum())
@@ -123,6 +127,8 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
         "updates_per_s": updates / wall,
         "compile_s": compile_s,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "estimate_mb": st.memory(cfg, seeds) / 2**20,
+        "xla_temp_mb": temp / 2**20,
     }
 
 
@@ -149,12 +155,13 @@ def bench_train(seed_counts=(1, 16), chunks: int = 3) -> dict:
 def print_table(report: dict) -> None:
     print(f"machine: {report['machine']}")
     print(f"{'stage':>9} {'seeds':>5} {'axis':>5} {'env steps/s':>12} {'updates/s':>10} "
-          f"{'compile s':>9} {'peak MB':>8}")  # fmt: skip
+          f"{'compile s':>9} {'peak MB':>8} {'estimate MB':>11} {'XLA temp MB':>11}")  # fmt: skip
     for r in report["results"]:
         print(
             f"{r['stage']:>9} {r['seeds']:>5} {r.get('axis', 'vmap'):>5} "
             f"{r['env_steps_per_s']:>12.0f} "
-            f"{r['updates_per_s']:>10.0f} {r['compile_s']:>9.1f} {r['peak_rss_mb']:>8.0f}"
+            f"{r['updates_per_s']:>10.0f} {r['compile_s']:>9.1f} {r['peak_rss_mb']:>8.0f} "
+            f"{r['estimate_mb']:>11.0f} {r['xla_temp_mb']:>11.0f}"
         )
     mm = report["matmul_flop_s"]
     print(f"dense matmul: {mm / 1e9:.1f} GFLOP/s")

@@ -3,7 +3,10 @@ auto-resetting envs, replay, key), env reset and step, transitions, episode metr
 warm-up actions, and one generic chunk: `lax.scan` over K env steps of one run with its
 updates. What differs between stages (how the action is chosen, which transitions are
 stored and with what reward, extra metrics) is a `Step` of plain functions; the run axis
-is added by the caller (`msmar_jax.runs.spec.over_runs`).
+is added by the caller (`msmar_jax.runs.spec.over_runs`). A stage may keep its replay's
+transitions packed (`TransitionCodec`: the env's observations without the obstacle slots
+no observation of the stage fills, 0/1 features as bits), exactly: sampling decodes them
+bitwise.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import envs
 from msmar_jax.core import ddpg, replay
 
 COUNTS = ("episodes", "successes", "crashes")  # summed over a chunk; the rest averaged
+BINARY_FEATURES = 2  # the last obstacle features, 0 or 1: one-hot sphere, cylinder
 
 
 @struct.dataclass
@@ -58,6 +62,108 @@ def transition(obs: jax.Array, action: jax.Array, stepped: EnvState) -> ddpg.Tra
     )
 
 
+def _binary(x: jax.Array) -> jax.Array:
+    """x is exactly +0.0 or 1.0 (what a bit gives back)."""
+    return (jax.lax.bitcast_convert_type(x, jnp.uint32) == 0) | (x == 1.0)
+
+
+def _zero(x: jax.Array) -> jax.Array:
+    """x is exactly +0.0."""
+    return jax.lax.bitcast_convert_type(x, jnp.uint32) == 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservationCodec:
+    """The env's observation [..., OBS] (envs/observation.py) stored exactly in less: the
+    ego features and the first `slots` obstacle slots' continuous features as float32,
+    their one-hot features and mask entries as bools (`bits`), and nothing of the slots
+    beyond `slots`, which are empty (all +0.0) where at most `slots` obstacles are active
+    (observations sort filled slots first). `encode` also says per row whether it holds
+    (every dropped entry +0.0, every bit entry +0.0 or 1.0); decoding such a row gives
+    its observation back bitwise."""
+
+    max_obstacles: int
+    slots: int
+
+    def __post_init__(self):
+        if not 0 <= self.slots <= self.max_obstacles:
+            raise ValueError(f"slots={self.slots} must be in [0, {self.max_obstacles}]")
+
+    @property
+    def bits(self) -> int:
+        return self.slots * (BINARY_FEATURES + 1)
+
+    def encode(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(values f32 [..., E + slots x (F - 2)], bits bool [..., slots x 3], ok [...])."""
+        ego, feats, mask = envs.split_observation(obs, self.max_obstacles)
+        k, lead, cut = self.slots, obs.shape[:-1], BINARY_FEATURES
+        kept = feats[..., :k, :]
+        continuous = kept[..., :-cut].reshape(*lead, k * (envs.OBSTACLE_FEATURES - cut))
+        binary = jnp.concatenate([kept[..., -cut:].reshape(*lead, k * cut), mask[..., :k]], -1)
+        ok = (
+            jnp.all(_binary(binary), axis=-1)
+            & jnp.all(_zero(feats[..., k:, :]), axis=(-2, -1))
+            & jnp.all(_zero(mask[..., k:]), axis=-1)
+        )
+        return jnp.concatenate([ego, continuous], -1), binary == 1.0, ok
+
+    def decode(self, values: jax.Array, bits: jax.Array) -> jax.Array:
+        """The observations [..., OBS] of `encode`'s values and bits."""
+        k, n, f, cut = self.slots, self.max_obstacles, envs.OBSTACLE_FEATURES, BINARY_FEATURES
+        lead, f32 = values.shape[:-1], jnp.float32
+        continuous = values[..., envs.EGO_SIZE :].reshape(*lead, k, f - cut)
+        onehot = bits[..., : k * cut].reshape(*lead, k, cut).astype(f32)
+        return jnp.concatenate(
+            [
+                values[..., : envs.EGO_SIZE],
+                jnp.concatenate([continuous, onehot], -1).reshape(*lead, k * f),
+                jnp.zeros((*lead, (n - k) * f), f32),  # the slots no observation fills
+                bits[..., k * cut :].astype(f32),  # the mask of the kept slots
+                jnp.zeros((*lead, n - k), f32),
+            ],
+            axis=-1,
+        )
+
+
+@struct.dataclass
+class PackedTransition:
+    """A `ddpg.Transition` as a replay stores it with a `TransitionCodec`: both
+    observations' values, and their bits with `terminated` packed 8 to a byte."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    flags: jax.Array  # uint8 [ceil((2 x codec bits + 1) / 8)]
+    demo_action: jax.Array | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class TransitionCodec:
+    """`ddpg.Transition` rows [B] kept exactly as `PackedTransition`s (replay.Codec):
+    obs and next_obs through `obs` (an `ObservationCodec`), terminated as a bit."""
+
+    obs: ObservationCodec
+
+    def encode(self, t: ddpg.Transition) -> tuple[PackedTransition, jax.Array]:
+        obs, obs_bits, obs_ok = self.obs.encode(t.obs)
+        nxt, nxt_bits, nxt_ok = self.obs.encode(t.next_obs)
+        term = t.terminated[..., None]
+        bits = jnp.concatenate([obs_bits, nxt_bits, term == 1.0], axis=-1)
+        flags = jnp.packbits(bits, axis=-1)
+        packed = PackedTransition(obs, t.action, t.reward, nxt, flags, t.demo_action)
+        return packed, obs_ok & nxt_ok & _binary(t.terminated)
+
+    def decode(self, p: PackedTransition) -> ddpg.Transition:
+        n = self.obs.bits
+        bits = jnp.unpackbits(p.flags, axis=-1, count=2 * n + 1).astype(bool)
+        return ddpg.Transition(
+            obs=self.obs.decode(p.obs, bits[..., :n]), action=p.action, reward=p.reward,
+            next_obs=self.obs.decode(p.next_obs, bits[..., n : 2 * n]),
+            terminated=bits[..., 2 * n].astype(jnp.float32), demo_action=p.demo_action,
+        )  # fmt: skip
+
+
 def episode_metrics(stepped: EnvState) -> dict[str, jax.Array]:
     return {
         "episodes": jnp.sum(stepped.done),
@@ -69,11 +175,11 @@ def episode_metrics(stepped: EnvState) -> dict[str, jax.Array]:
 
 def init_runner(
     key: jax.Array, env: envs.PursuitEnv, cfg: ddpg.DDPGConfig, params: envs.EnvParams,
-    make_transition: Callable = None,
+    make_transition: Callable = None, codec: replay.Codec | None = None,
 ) -> Runner:  # fmt: skip
     """A fresh runner of one run: learner, cfg.envs_per_seed envs reset with `params`, and
     an empty replay shaped like `make_transition(state, action, stepped)` of one env
-    (default: the env's own transition)."""
+    (default: the env's own transition), stored through `codec` (None: as it is)."""
     k_learner, k_env, k_run = jax.random.split(key, 3)
     learner = ddpg.init_ddpg(k_learner, cfg, env.observation_size)
     env_state = env_reset(env, k_env, cfg.envs_per_seed, params)
@@ -82,7 +188,7 @@ def init_runner(
         example = transition(one.obs, jnp.zeros((3,)), one)
     else:
         example = make_transition(one, jnp.zeros((3,)), one)
-    buffer = replay.init_replay(example, cfg.buffer_capacity)
+    buffer = replay.init_replay(example, cfg.buffer_capacity, codec)
     return Runner(learner, env_state, buffer, k_run, jnp.int32(0))
 
 
@@ -150,7 +256,13 @@ def summarise(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
 
 def chunk_row(runner: Runner, metrics) -> dict:
     """Host-side row of one chunk of runners [R]: env steps per run, success and crash
-    rates over all runs' finished episodes, every other metric averaged over runs."""
+    rates over all runs' finished episodes, every other metric averaged over runs. A
+    replay that met an item its codec cannot store exactly stops the run here."""
+    if not bool(jnp.all(runner.buffer.exact)):
+        raise RuntimeError(
+            "replay: an item could not be stored exactly by its codec "
+            f"({runner.buffer.codec}); the observation layout broke the codec's assumption"
+        )
     m = jax.device_get(metrics)
     episodes = jnp.maximum(jnp.sum(m["episodes"]), 1)
     row = {"env_steps": int(runner.env_steps[0])}

@@ -2,13 +2,16 @@
 
 Every buffer that scales with the config is counted for all runs (seeds) of a config,
 each stage by its own `Stage.memory`. For MSMAR: the stage-1 and stage-3 runners
-exactly (replay buffers, env states, learner params, optimiser states, keys:
-`jax.eval_shape` of their initialisers, so the count is the allocation), the update
-batches and the networks' activations, the discriminator's
-rollouts and datasets, the evaluation's per-step rows, and the final params kept from
-stage to stage. Stages run one after another and a stage's runner is dropped at its
-end, so the need is the largest stage plus the params. Not counted: XLA's temporaries
-inside a compiled step (a few batch-sized arrays) and the interpreter itself (~1 GB).
+exactly (replay buffers in their stored form, stage 3's packed by its codec; env states,
+learner params, optimiser states, keys: `jax.eval_shape` of their initialisers, so the
+count is the allocation), the update batches and the networks' activations, the
+discriminator's rollouts and datasets, the evaluation's per-step rows, and the final
+params kept from stage to stage. Stages run one after another and a stage's runner is
+dropped at its end, so the need is the largest stage plus the params. Not counted:
+XLA's temporaries inside a compiled step (a few batch-sized arrays), the interpreter
+itself (~1 GB), and with runs_axis "map" the second copy of the runners that
+`lax.map`'s stacked output is inside a chunk (`core.axis`; `msmar bench train` shows it
+as xla_temp_mb: at 16 default stage-3 runs 2.8 GiB beside the 2.7 GiB estimate).
 """
 
 from __future__ import annotations

@@ -132,6 +132,21 @@ def learner_hyper(hyper: dict):
     return h.ddpg, h.bc_weight
 
 
+def obstacle_slots(cfg) -> int:
+    """The obstacle slots a stage-3 observation can fill: the most obstacles active at any
+    of its curriculum levels (envs.CURRICULUM; the slots beyond stay empty)."""
+    most = max(envs.CURRICULUM[level][0] for level in cfg.levels)
+    return min(cfg.recovery.ddpg.max_obstacles, most)
+
+
+def replay_codec(cfg) -> rollout.TransitionCodec:
+    """How stage 3's replay stores a transition (exactly, in about 60% of its bytes by
+    default): both observations without the slots no level fills, one-hots, masks and
+    terminated as bits (`rollout.TransitionCodec`)."""
+    n = cfg.recovery.ddpg.max_obstacles
+    return rollout.TransitionCodec(rollout.ObservationCodec(n, obstacle_slots(cfg)))
+
+
 def _init_transition(cfg, state, action, stepped):
     hyper = RecoveryHyper.of(cfg)
     return recovery_transition(cfg.recovery, hyper, state, action, stepped, jnp.zeros((3,)))
@@ -172,7 +187,8 @@ class RecoveryStage(rollout.DDPGStage):
         env = cfg.train_env()
         first = envs.curriculum_params(env.params, cfg.levels[0])
         return rollout.init_runner(key, env, cfg.recovery.ddpg, first,
-                                   functools.partial(_init_transition, cfg))  # fmt: skip
+                                   functools.partial(_init_transition, cfg),
+                                   replay_codec(cfg))  # fmt: skip
 
     def chunk(self, cfg, learn: bool):
         shield = reference.shield_policy(cfg.demo_horizon)
