@@ -16,7 +16,7 @@ from test_train_cli import TINY
 import envs
 import msmar_jax
 from msmar_jax import methods
-from msmar_jax.core import rollout
+from msmar_jax.core import replay, rollout
 from msmar_jax.methods.msmar import discriminator, switch
 from msmar_jax.runs import config, run_io
 
@@ -159,10 +159,9 @@ def test_recovery_chunk_stores_exactly_the_switched_transitions(recovery_chunk):
             assert 0 < count < steps * envs_n and fired[0].sum() == 2
         buf = out.buffer
         assert int(buf.size) == count and int(buf.index) == count
-        np.testing.assert_allclose(
-            np.asarray(buf.items.obs[:count]), stored_obs, rtol=1e-6, atol=1e-6
-        )
-        np.testing.assert_array_equal(np.asarray(buf.items.obs[count:]), 0.0)  # untouched
+        stored = replay.read(buf, jnp.arange(buf.items.obs.shape[0])).obs  # decoded
+        np.testing.assert_allclose(np.asarray(stored[:count]), stored_obs, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(stored[count:]), 0.0)  # untouched
         assert float(metrics["switch_fraction"]) == pytest.approx(count / (steps * envs_n))
 
 

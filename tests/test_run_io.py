@@ -114,8 +114,10 @@ def test_content_hashes_find_every_kind_of_damage(tmp_path):
 @pytest.mark.parametrize("bc_weight", [0.0, 0.4])
 def test_replay_estimate_matches_the_allocated_buffers(bc_weight):
     """DESIGN.md §3.5: the stage-3 estimate made before allocating is the runners' bytes
-    plus one update's; a replay item is obs, next_obs, action, reward, terminated (f32)
-    and, with bc, the demonstrator's action (counted by hand)."""
+    plus one update's; a replay item is packed (rollout.TransitionCodec): obs and
+    next_obs without the K slots no level fills, without their one-hots and masks (f32),
+    action, reward and, with bc, the demonstrator's action (f32), and the 2 x 3K one-hot
+    and mask bits with terminated, 8 to a byte (counted by hand)."""
     import dataclasses
 
     from msmar_jax import methods
@@ -129,8 +131,9 @@ def test_replay_estimate_matches_the_allocated_buffers(bc_weight):
     cfg = dataclasses.replace(CFG, recovery=rec)
     stage = methods.get("msmar").stage("recovery")
     runner = spec.abstract_runner(stage, cfg, cfg.seeds)
-    obs = cfg.train_env().observation_size
-    item = 4 * (2 * obs + 3 + 1 + 1) + (12 if bc_weight > 0 else 0)
+    k = recovery.obstacle_slots(cfg)
+    packed_obs = envs.EGO_SIZE + k * (envs.OBSTACLE_FEATURES - 2)
+    item = 4 * (2 * packed_obs + 3 + 1) + (12 if bc_weight > 0 else 0) + -(-(6 * k + 1) // 8)
     assert replay.item_bytes(runner.buffer) == item
     buffers = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(runner.buffer.items))
     assert buffers == cfg.seeds * 1000 * item

@@ -462,7 +462,8 @@ def test_memory_estimate_counts_the_allocated_runners():
         leaves = jax.tree.leaves(runner.buffer.items)
         item = sum(np.asarray(x).nbytes for x in leaves) // (cfg.seeds * leaves[0].shape[1])
         widths = sum(ddpg_cfg.actor_hidden) + sum(ddpg_cfg.critic_hidden)
-        update = cfg.seeds * ddpg_cfg.batch_size * (item + 16 * widths)
+        at_once = 1 if cfg.runs_axis == "map" else cfg.seeds  # map: one run's update at a time
+        update = at_once * ddpg_cfg.batch_size * (item + 16 * widths)
         assert stage.memory(cfg, cfg.seeds) == allocated + update
         assert memory.estimate(cfg)[name] == allocated + update
     # the evaluation's rows: run_episodes' per-step rows are part of episode_bytes

@@ -274,13 +274,17 @@ def chunk_row(runner: Runner, metrics) -> dict:
     return row
 
 
-def runner_bytes(init: Callable, runs: int, cfg: ddpg.DDPGConfig) -> int:
+def runner_bytes(
+    init: Callable, runs: int, cfg: ddpg.DDPGConfig, at_once: int | None = None
+) -> int:
     """Memory of a DDPG stage for `runs` runs: the runners exactly (`jax.eval_shape` of
     the one-run `init()`: replays, env states, params, optimiser states, keys), plus one
-    update's batch and activations."""
+    update's batch and activations for the `at_once` runs computed together (all of them
+    under vmap; one under the runs axis "map", which updates the runners in place)."""
     one = jax.eval_shape(init)
     item = replay.item_bytes(one.buffer)
-    return runs * replay.tree_bytes(one) + ddpg.update_bytes(runs, cfg, item)
+    at_once = runs if at_once is None else at_once
+    return runs * replay.tree_bytes(one) + ddpg.update_bytes(at_once, cfg, item)
 
 
 class DDPGStage:
@@ -308,4 +312,5 @@ class DDPGStage:
 
     def memory(self, cfg, runs: int) -> int:
         init = functools.partial(self.init, cfg, jax.random.PRNGKey(0), None)
-        return runner_bytes(init, runs, self.ddpg_config(cfg))
+        at_once = 1 if cfg.runs_axis == "map" else runs
+        return runner_bytes(init, runs, self.ddpg_config(cfg), at_once)

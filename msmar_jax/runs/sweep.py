@@ -503,11 +503,13 @@ class Sweep:
     def _run_units(self, engine, tasks: list[dict], what: str) -> list[dict]:
         outs = []
         total_steps = sum(self._unit_steps(t) for t in tasks)
-        done_steps, t0 = 0, time.perf_counter()
+        total_runs = sum(len(t["runs"]) for t in tasks)
+        done_steps, done_runs, t0 = 0, 0, time.perf_counter()
         for k, (task, out) in enumerate(engine.map(tasks), 1):
             outs.append((task, out))
             self._store(task, out)
             done_steps += self._unit_steps(task)
+            done_runs += len(task["runs"])
             wall = time.perf_counter() - t0
             rate = done_steps / wall if wall > 0 else 0.0
             eta = (total_steps - done_steps) / rate if rate > 0 else 0.0
@@ -518,8 +520,8 @@ class Sweep:
                 "compile_s": round(compile_s, 2), "resumed": out.get("resumed", False),
             })  # fmt: skip
             steps = f", {rate:,.0f} env steps/s, eta {eta:,.0f} s" if total_steps else ""
-            self._say(f"{what} unit {k}/{len(tasks)} ({len(task['runs'])} runs) done in "
-                      f"{out['wall_s']:.1f} s (compile {compile_s:.1f} s){steps}")  # fmt: skip
+            self._say(f"{what} unit {k}/{len(tasks)} done in {out['wall_s']:.1f} s (compile "
+                      f"{compile_s:.1f} s); runs {done_runs}/{total_runs}{steps}")  # fmt: skip
         return outs
 
     def _unit_steps(self, task: dict) -> int:

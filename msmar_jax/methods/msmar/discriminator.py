@@ -414,9 +414,12 @@ class DiscriminatorStage:
         return row, summary
 
     def memory(self, cfg, runs: int) -> int:
-        """The training and held-out rollouts of every level (obs, g, g_next, flags; with
-        the td target also next_obs), their window datasets (a copy of obs, targets and
-        validity [M, n]) and one fitting batch with its activations, for `runs` runs."""
+        """What the chunk returns for every run: the held-out window dataset (a copy of
+        obs, targets and validity [M, n]) and g; and what one run computes on the way:
+        the training and held-out rollouts of every level (obs, g, g_next, flags; with
+        the td target also next_obs), the training windows and one fitting batch with its
+        activations, for one run at a time under the runs axis "map", for all under
+        "vmap"."""
         dc = cfg.disc
         obs = cfg.train_env().observation_size * F32
         rows = len(cfg.levels) * dc.rollout_steps * dc.rollout_envs
@@ -425,4 +428,6 @@ class DiscriminatorStage:
         dataset_row = obs + dc.n_heads * (F32 + 1)
         datasets = 1 if dc.target == "td" else 2  # held-out always; training with windows
         fit_batch = dc.batch_size * (dataset_row + 3 * sum(dc.hidden) * F32)
-        return runs * (rows * (train_row + row + datasets * dataset_row) + fit_batch)
+        outputs = rows * (dataset_row + F32)
+        work = rows * (train_row + row + (datasets - 1) * dataset_row) + fit_batch
+        return runs * outputs + (1 if cfg.runs_axis == "map" else runs) * work
