@@ -520,8 +520,9 @@ def test_a_run_that_does_not_fit_is_refused_before_allocating(sets, part, tmp_pa
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert "needs" in err and "available" in err and f"({part}" in err
     assert not (tmp_path / "run").exists()
-    # the default config at 60 seeds on a 24 GiB machine (the probe of issue 14)
-    cfg = config.load(trainer_default_config(), "full", ["seeds=60"])
+    # the default config at 120 seeds on a 24 GiB machine (the probe of issue 14 used 60
+    # seeds; since the packed replay and the in-place runs axis 60 seeds need 12.3 GiB)
+    cfg = config.load(trainer_default_config(), "full", ["seeds=120"])
     with pytest.raises(ValueError, match="needs .* GiB"):
         train_cmd.check_memory(cfg, available=24 * 2**30)
     train_cmd.check_memory(config.load(trainer_default_config(), "full"), 24 * 2**30)

@@ -1,7 +1,7 @@
 """`msmar bench sweep`: what a sweep of R runs of the default config's stage 1 and stage
 3 costs (DESIGN.md §5): runs x env steps per second, seed-updates per second (updates
 summed over runs), compiled functions, memory per run (the planner's estimate) and peak
-RSS, for R = 1, 8, 32, 64, and the speed-up from sharding the runs over 2 host devices.
+RSS, for R = 1, 8, 16, 32, 64, and the speed-up from sharding the runs over 2 host devices.
 
 Each cell runs in its own subprocess (its own peak RSS, its own XLA device count) and
 trains exactly as a sweep unit does: the memory planner cuts R runs into slices that fit
@@ -21,7 +21,7 @@ import sys
 import time
 
 STAGES = ("pursuit", "recovery")
-RUNS = (1, 8, 32, 64)
+RUNS = (1, 8, 16, 32, 64)  # 16: the default run's seeds (its peak memory)
 DEVICE_RUNS = (8, 32)  # also measured on 2 host devices
 FLAG = "--xla_force_host_platform_device_count"
 

@@ -429,5 +429,6 @@ class DiscriminatorStage:
         datasets = 1 if dc.target == "td" else 2  # held-out always; training with windows
         fit_batch = dc.batch_size * (dataset_row + 3 * sum(dc.hidden) * F32)
         outputs = rows * (dataset_row + F32)
-        work = rows * (train_row + row + (datasets - 1) * dataset_row) + fit_batch
+        # the training windows, and the held-out windows before they reach the output
+        work = rows * (train_row + row + datasets * dataset_row) + fit_batch
         return runs * outputs + (1 if cfg.runs_axis == "map" else runs) * work
