@@ -297,7 +297,8 @@ def test_recovery_estimate_counts_the_packed_items():
         assert replay.item_bytes(runner.buffer) == item
         assert replay.tree_bytes(runner.buffer.items) == cfg.seeds * 24 * item
         widths = sum(rec.ddpg.actor_hidden) + sum(rec.ddpg.critic_hidden)
-        update = cfg.seeds * rec.ddpg.batch_size * (item + 16 * widths)
+        at_once = 1 if cfg.runs_axis == "map" else cfg.seeds  # map: one run's update at a time
+        update = at_once * rec.ddpg.batch_size * (item + 16 * widths)
         assert stage.memory(cfg, cfg.seeds) == replay.tree_bytes(runner) + update
     real = spec.init(stage, CFG, spec.RunSpec.of(METHOD, CFG))
     assert sum(np.asarray(x).nbytes for x in jax.tree.leaves(real)) == replay.tree_bytes(

@@ -138,7 +138,8 @@ def test_replay_estimate_matches_the_allocated_buffers(bc_weight):
     buffers = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(runner.buffer.items))
     assert buffers == cfg.seeds * 1000 * item
     allocated = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(runner))
-    update = cfg.seeds * rec.ddpg.batch_size * (item + 4 * 4 * (128 + 128 + 128 + 128))
+    at_once = 1 if cfg.runs_axis == "map" else cfg.seeds  # map: one run's update at a time
+    update = at_once * rec.ddpg.batch_size * (item + 4 * 4 * (128 + 128 + 128 + 128))
     assert stage.memory(cfg, cfg.seeds) == allocated + update
 
 
