@@ -1,7 +1,7 @@
 """`msmar sweep` end to end on the tiny config: a 2 x 2 grid (switch.epsilon x
 recovery.bc_weight) x 2 seeds = 8 runs. Stages 1-2 are trained once per seed and
-shared; stage 3 in two static groups (bc on / off) of 4 runs each; one point IS the
-tiny config, so its runs must equal `msmar train`'s bitwise (runs_axis "map"). The same
+shared; stage 3 in two static groups (bc on / off) of 4 runs each (that a sweep's run
+equals `msmar train`'s bitwise is in test_train_cli, beside its tiny run). The same
 table comes back after kill -9 and --resume, from 2 devices with the memory planner
 cutting the groups, and from the Ray engine with a worker killed mid-task."""
 
@@ -15,7 +15,6 @@ import sys
 import time
 
 import hypothesis.strategies as st
-import jax
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -83,29 +82,6 @@ def test_stages_are_shared_and_grouped_and_the_files_are_written(swept):
     for name in ("sweep.md", "sweep.csv", "sweep.png"):
         assert (swept / name).stat().st_size > 0
     assert len((swept / "sweep.csv").read_text().splitlines()) == 5
-
-
-def test_a_sweep_point_equals_msmar_train_of_its_config(swept, finished):
-    """Point (epsilon -0.1, bc 0) is the tiny config: its two runs, trained in groups with
-    other points' runs (and its stages 1-2 shared by all four points), have bitwise the
-    parameters `msmar train` gives the tiny config alone."""
-    cfg_train, params = run_io.load_run(finished)
-    (point,) = sweep.resolve_points(
-        finished.parent / "tiny.toml",
-        None,
-        [],
-        [(("switch.epsilon", "-0.1"), ("recovery.bc_weight", "0"))],
-        2,
-    )
-    assert point.cfg == cfg_train
-    for i, stage in enumerate(METHOD.stages):
-        for seed in range(2):
-            path = swept / "results" / stage.name / (
-                sweep.identity(METHOD, point.cfg, seed, i) + ".msgpack")  # fmt: skip
-            got = sweep._load_tree(path, sweep.one_result(stage, point.cfg))
-            want = jax.tree.map(lambda a, s=seed: np.asarray(a[s]), params[stage.name])
-            for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-                np.testing.assert_array_equal(x, y)
 
 
 def _metrics_rows(out, stage: str) -> int:

@@ -646,3 +646,35 @@ def test_thresholds_are_traced_one_compiled_call_for_all(finished, monkeypatch):
     assert run_io.json_safe(together[1]) == run_io.json_safe(default)
     fractions = [np.mean([s["recovery_fraction"] for s in t]) for t in together]
     assert fractions[0] >= fractions[1] >= fractions[2]  # a higher threshold switches less
+
+
+def test_a_sweep_point_equals_msmar_train_of_its_config(work, finished):
+    """`msmar sweep` of the one point that is the tiny config (its units go through the
+    sweep's planner, results store and grouped trainer): bitwise the parameters of
+    `msmar train`, every stage and seed."""
+    from msmar_jax.runs import sweep
+
+    root, env = work
+    out = root / "sweep_one_point"
+    cmd = [sys.executable, "-m", "msmar_jax", "sweep", str(root / "tiny.toml"), "--grid",
+           "switch.epsilon=-0.1", "--seeds", "2", "--out", str(out), "--quiet"]  # fmt: skip
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cfg_train, params = run_io.load_run(finished)
+    (point,) = sweep.resolve_points(
+        root / "tiny.toml", None, [], [(("switch.epsilon", "-0.1"),)], 2
+    )
+    assert point.cfg == cfg_train
+    for i, stage in enumerate(METHOD.stages):
+        for seed in range(2):
+            ident = sweep.identity(METHOD, point.cfg, seed, i)
+            got = sweep._load_tree(out / "results" / stage.name / f"{ident}.msgpack",
+                                   sweep.one_result(stage, point.cfg))  # fmt: skip
+            want = jax.tree.map(lambda a, s=seed: np.asarray(a[s]), params[stage.name])
+            for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+                np.testing.assert_array_equal(x, y)
+    # and its test-key evaluation is msmar train's (the same keys, the same policy)
+    r = json.loads((out / "sweep.json").read_text())
+    train_eval = json.loads((finished / "evaluation.json").read_text())
+    msmar = next(m for m in train_eval["methods"] if m["method"] == "msmar")
+    assert run_io.json_safe(r["best"]["test"]["per_seed"]) == msmar["per_seed"]
