@@ -10,6 +10,7 @@ import tomllib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
 LINE_METRICS = ("reach_avoid_rate", "zero_danger_rate", "success_rate")
 
@@ -77,12 +78,16 @@ def heatmap_figure(result: dict, keys: list[str]) -> Figure:
     for i in range(len(va)):
         for j in range(len(vb)):
             if math.isfinite(grid[i, j]):
-                ax.text(j, i, f"{grid[i, j]:.3f}", ha="center", va="center", color="w", fontsize=9)
+                light = grid[i, j] > np.nanmin(grid) + 0.6 * (np.nanmax(grid) - np.nanmin(grid))
+                ax.text(j, i, f"{grid[i, j]:.3f}", ha="center", va="center", fontsize=9,
+                        color="k" if light else "w")  # fmt: skip
     fig.colorbar(im, ax=ax, label=f"{result['metric']} (mean over {result['seeds']} seeds)")
     best = result["best"]["overrides"]
-    ax.plot(vb.index(best[b]), va.index(best[a]), marker="s", markersize=28, mfc="none",
-            mec="red", mew=2, label="best (validation)")  # fmt: skip
-    ax.legend(loc="upper left", fontsize=8)
+    cell = Rectangle((vb.index(best[b]) - 0.5, va.index(best[a]) - 0.5), 1, 1, fill=False,
+                     edgecolor="red", linewidth=3, label="best (validation)")  # fmt: skip
+    ax.add_patch(cell)
+    ax.legend(handles=[cell], loc="upper left", bbox_to_anchor=(0, 1.12), fontsize=8,
+              frameon=False)  # fmt: skip
     ax.set_title(f"{result['method']}: {result['metric']} on validation keys", fontsize=9)
     return fig
 
