@@ -42,3 +42,17 @@ def finished(work):
     _, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr
     return out
+
+
+GROUPS = {"finished": "train", "swept": "sweep"}  # expensive fixtures -> one xdist worker
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under `pytest -n 2 --dist loadgroup` (make test) the tests that use an expensive
+    run fixture go to one worker, which builds it once; every other test is free to run
+    on either worker."""
+    for item in items:
+        for fixture, group in GROUPS.items():
+            if fixture in getattr(item, "fixturenames", ()):
+                item.add_marker(pytest.mark.xdist_group(group))
+                break

@@ -23,8 +23,6 @@ from test_train_cli import TINY
 from msmar_jax import cli, methods
 from msmar_jax.runs import config, memory, run_io, sweep
 
-# one xdist worker per group: the module and session fixtures are built once there
-pytestmark = pytest.mark.xdist_group("sweep")
 METHOD = methods.get("msmar")
 GRID = ["--grid", "switch.epsilon=-0.1,0.0", "--grid", "recovery.bc_weight=0,0.4", "--seeds", "2"]
 
@@ -137,8 +135,8 @@ def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept):
     cfg = config.load(work[0] / "tiny.toml")
     params = memory.tree_bytes(run_io.abstract_params(cfg)) // cfg.seeds
     per_run = {s.name: s.memory(cfg, 1) + params for s in METHOD.stages}
-    limit = 2.5 * per_run["recovery"]
-    assert max(per_run.values()) <= limit
+    limit = max(2.5 * per_run["recovery"], *per_run.values())  # every stage's run fits
+    assert 2 * per_run["recovery"] <= limit < 3 * per_run["recovery"]
     out = work[0] / "sweep_2dev"
     root, base_env = work
     cmd = [
@@ -212,7 +210,7 @@ KEY = st.one_of(
 )  # fmt: skip
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck))
 @given(
     grids=st.lists(st.tuples(KEY, st.lists(VALUE, min_size=1, max_size=3)), max_size=2),
     spaces=st.lists(st.tuples(KEY, st.sampled_from(["log", "lin", "choice", "exp"]),

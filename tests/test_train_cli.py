@@ -21,8 +21,6 @@ from msmar_jax import cli, methods
 from msmar_jax.cli import train as train_cmd
 from msmar_jax.runs import checkpoint, config, evaluate, integrity, memory, run_io, spec, trainer
 
-# one xdist worker per group: the module and session fixtures are built once there
-pytestmark = pytest.mark.xdist_group("train")
 METHOD = methods.get("msmar")
 
 TINY = """
@@ -355,16 +353,19 @@ def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
 
 
 def test_from_with_another_discriminator_reuses_stage_1_only(work, finished, tmp_path):
-    out = tmp_path / "n2"
-    mine, theirs, disc = _train_from(work, finished, out, "disc.n_heads=2")
+    """Another discriminator learning rate (a stage-2 key; traced, so the donor's
+    compiled chunks are reused from the cache): stage 1 copied, stages 2-3 trained anew.
+    (That a shape key such as disc.n_heads splits the same way is test_sweep's.)"""
+    out = tmp_path / "lr"
+    mine, theirs, disc = _train_from(work, finished, out, "disc.lr=3e-3")
     assert mine[:disc] == theirs[:disc]  # stage 1 copied
     assert mine[disc]["stage"] == "disc" and mine[disc] != theirs[disc]  # stage 2 trained anew
     _, a = run_io.load_run(finished)
     _, b = run_io.load_run(out)
     for x, y in zip(jax.tree.leaves(a["pursuit"]), jax.tree.leaves(b["pursuit"]), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    heads = [np.shape(leaf)[-1] for leaf in jax.tree.leaves(b["disc"])]
-    assert heads[-1] == 2 and [np.shape(x)[-1] for x in jax.tree.leaves(a["disc"])][-1] == 3
+    pairs = zip(jax.tree.leaves(a["disc"]), jax.tree.leaves(b["disc"]), strict=True)
+    assert any(not np.array_equal(x, y) for x, y in pairs)
 
 
 # ------------------------------------------------------------------ hardening (issue 14)
