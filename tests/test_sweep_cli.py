@@ -135,7 +135,8 @@ def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept):
     cfg = config.load(work[0] / "tiny.toml")
     params = memory.tree_bytes(run_io.abstract_params(cfg)) // cfg.seeds
     per_run = {s.name: s.memory(cfg, 1) + params for s in METHOD.stages}
-    limit = max(2.5 * per_run["recovery"], *per_run.values())  # every stage's run fits
+    # every stage's run fits (2% above the largest: --max-memory is given in GB, rounded)
+    limit = max(2.5 * per_run["recovery"], 1.02 * max(per_run.values()))
     assert 2 * per_run["recovery"] <= limit < 3 * per_run["recovery"]
     out = work[0] / "sweep_2dev"
     root, base_env = work
