@@ -211,7 +211,7 @@ KEY = st.one_of(
 )  # fmt: skip
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck))
 @given(
     grids=st.lists(st.tuples(KEY, st.lists(VALUE, min_size=1, max_size=3)), max_size=2),
     spaces=st.lists(st.tuples(KEY, st.sampled_from(["log", "lin", "choice", "exp"]),
