@@ -49,6 +49,11 @@ def int_in(lo: int, hi: int | None = None):
     return parse
 
 
+def add_set_option(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """`--set KEY=VALUE` (repeatable): a config override, as `msmar train` and `sweep` read it."""
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=help_text)
+
+
 def add_run_options(parser: argparse.ArgumentParser) -> None:
     """RUN_DIR and the env choices shared by the commands that read a trained run."""
     from envs.params import EVADERS, SCENARIOS

@@ -12,7 +12,7 @@ import os
 import pathlib
 import sys
 
-from msmar_jax.cli import int_in
+from msmar_jax.cli import add_set_option, int_in
 
 
 def _positive_float(text: str) -> float:
@@ -63,13 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="seeds per point (default the config's seeds)",
     )
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config key for every point",
-    )
+    add_set_option(parser, "override a config key for every point")
     parser.add_argument(
         "--metric",
         choices=METRICS,

@@ -9,7 +9,7 @@ import json
 import pathlib
 import sys
 
-from msmar_jax.cli import int_in
+from msmar_jax.cli import add_set_option, int_in
 
 DEFAULT_CONFIG = pathlib.Path(__file__).resolve().parents[2] / "experiments/configs/msmar.toml"
 
@@ -25,13 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", default=None, help="a [profiles.NAME] table: quick, full")
     parser.add_argument("--method", default=None, help="method (msmar)")
     parser.add_argument("--seeds", type=int_in(1), default=None, help="number of seeds")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any config key, e.g. recovery.ddpg.batch_size=64",
-    )
+    add_set_option(parser, "override any config key, e.g. recovery.ddpg.batch_size=64")
     parser.add_argument(
         "--out",
         type=pathlib.Path,
