@@ -62,6 +62,13 @@ batch_size = 16
 buffer_capacity = 512
 envs_per_seed = 4
 
+[baseline.ddpg]  # the trained baselines' learner (msmar reproduce)
+actor_hidden = [16]
+critic_hidden = [16]
+batch_size = 16
+buffer_capacity = 512
+envs_per_seed = 4
+
 [profiles.nan]  # lr 1 and a 12-layer critic: Q overflows float32 in the first updates
 pursuit_hyper = { actor_lr = 1.0, critic_lr = 1.0 }
 pursuit = { critic_hidden = [256, 256, 256, 256, 256, 256, 256, 256, 256, 256, 256, 256] }

@@ -16,6 +16,7 @@ COMMANDS = {
     "train": ("msmar_jax.cli.train", "train a method for N seeds (checkpointed, --resume)"),
     "evaluate": ("msmar_jax.cli.evaluate", "evaluate a run directory on held-out episodes"),
     "sweep": ("msmar_jax.cli.sweep", "train and compare grid / random points x seeds"),
+    "reproduce": ("msmar_jax.cli.reproduce", "the paper's tables and figures, trained here"),
     "render": ("msmar_jax.cli.render", "draw one evaluation episode of a run"),
     "bench": ("msmar_jax.cli.bench", "throughput benchmarks (env, train)"),
     "demo": ("msmar_jax.cli.demo", "the scripted reference pursuers' table and picture"),

@@ -61,7 +61,8 @@ def run(args) -> int:
         )
     one = jax.tree.map(lambda a: a[args.seed], params)
     method = methods.get(cfg.method)
-    policy = method.policies[method.threshold[0]]  # the switching agent
+    # the switching agent (MSMAR); a baseline's one policy
+    policy = method.policies[method.threshold[0] if method.threshold else method.main]
     hyper = method.hyper(cfg)
     env = cfg.eval_env(args.scenario, args.evader)
     keys = evaluate.eval_keys(cfg.eval_episodes, "test")
@@ -74,6 +75,8 @@ def run(args) -> int:
 
     def act_risk(obs, g):
         action, rec = act(obs, g)
+        if policy.score is None:  # no switch: no risk to draw
+            return action, rec, jnp.full(g.shape, jnp.nan)
         return action, rec, policy.score(cfg, one, obs, g)
 
     trace = evaluate.trace_episode(
@@ -83,7 +86,7 @@ def run(args) -> int:
     steps = len(trace["g"]) - 1
     danger = int(jnp.sum(trace["g"][1:] > 0))
     title = (
-        f"MSMAR (seed {args.seed}) vs {env.config.evader} evader in "
+        f"{policy.record} (seed {args.seed}) vs {env.config.evader} evader in "
         f"{env.config.scenario}, evaluation episode {episode}: {outcome} after {steps} "
         f"steps, {danger} danger steps\norange: recovery policy acting; risk: "
         f"max(g, max_k D_k), switch above epsilon {cfg.epsilon:g}"
@@ -96,8 +99,8 @@ def run(args) -> int:
         dt=float(env.params.dt),
         obstacles=plotting.ObstacleSet.from_env(trace["obstacles"]),
         recovery=trace["recovery"],
-        risk=trace["risk"],
-        epsilon=cfg.epsilon,
+        risk=trace["risk"] if policy.score is not None else None,
+        epsilon=cfg.epsilon if policy.score is not None else None,
         title=title,
     )
     try:

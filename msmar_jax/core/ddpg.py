@@ -100,7 +100,8 @@ class Hyper:
 class Transition:
     """Replay item: obs [OBS], action [3], reward [], next_obs [OBS], terminated [] (1 on
     capture/crash; a truncation is not a termination, so it bootstraps); demo_action [3]
-    (optional): a demonstrator's action at obs, for the actor's behaviour-cloning term."""
+    (optional): a demonstrator's action at obs, for the actor's behaviour-cloning term;
+    cost [] (optional): a constraint cost of the step, for a cost critic (`lagrangian`)."""
 
     obs: jax.Array
     action: jax.Array
@@ -108,6 +109,7 @@ class Transition:
     next_obs: jax.Array
     terminated: jax.Array
     demo_action: jax.Array | None = None
+    cost: jax.Array | None = None
 
 
 @struct.dataclass

@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import State as EnvState
 from flax import struct
 
@@ -221,6 +222,9 @@ class Step:
     learner_hyper: Callable
     options: object = None  # stage-specific static values (policies, networks, configs)
     averaged: tuple[str, ...] = ()  # env metrics of the stepped state averaged per chunk
+    # update(step, learner, buf, key, hyper, state, stepped) -> (learner, metrics): the
+    # learning of one step; None: `ddpg.update_many` with `learner_hyper(hyper)`
+    update: Callable | None = None
 
 
 def step(spec: Step, frozen, hyper, env_params, runner: Runner, _):
@@ -231,7 +235,10 @@ def step(spec: Step, frozen, hyper, env_params, runner: Runner, _):
     item = spec.make_transition(spec, hyper, env_params, runner.env_state, action, stepped)
     buf = replay.add(runner.buffer, item, store)
     learner, metrics = runner.learner, {}
-    if spec.learn:
+    if spec.learn and spec.update is not None:
+        learner, metrics = spec.update(spec, learner, buf, k_update, hyper, runner.env_state,
+                                       stepped)  # fmt: skip
+    elif spec.learn:
         ddpg_hyper, bc_weight = spec.learner_hyper(hyper)
         learner, metrics = ddpg.update_many(
             spec.ddpg, learner, buf, k_update, ddpg_hyper, bc_weight
@@ -271,7 +278,20 @@ def chunk_row(runner: Runner, metrics) -> dict:
     for k, v in m.items():
         if k not in COUNTS:
             row[k] = float(jnp.mean(v))
+    row["per_run"] = per_run_values(m)
     return row
+
+
+def per_run_values(m: dict) -> dict[str, list[float]]:
+    """Each run's own numbers of a chunk (the curves' bands over seeds): its success and
+    crash rates over its finished episodes (NaN where none finished) and every averaged
+    metric."""
+    ep = np.asarray(m["episodes"], np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = {"success": np.where(ep > 0, np.asarray(m["successes"]) / ep, np.nan),
+               "crash": np.where(ep > 0, np.asarray(m["crashes"]) / ep, np.nan)}  # fmt: skip
+    out.update({k: np.asarray(v, np.float64) for k, v in m.items() if k not in COUNTS})
+    return {k: [float(x) for x in np.ravel(v)] for k, v in out.items()}
 
 
 def runner_bytes(

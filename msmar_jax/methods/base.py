@@ -107,6 +107,10 @@ class Method:
     probes: tuple[Probe, ...] = ()
     migrate: Callable | None = None  # a config table of an earlier version -> today's
     policy_traced: tuple[str, ...] = ()  # the config keys `policy_hyper` reads (traced)
+    # values the method fixes over a config file and its profile (before --set): a
+    # method that is another's with some choices pinned (msmar_spec)
+    overlay: dict | None = None
+    check: Callable | None = None  # cfg -> None or ValueError: the method's own checks
 
     @property
     def main(self) -> str:
@@ -124,6 +128,9 @@ class Method:
                 return s
         raise KeyError(name)
 
-    def hyper(self, cfg) -> dict:
-        """The traced values of one run: {stage name: values, **policy_hyper(cfg)}."""
-        return {**{s.name: s.hyper(cfg) for s in self.stages}, **self.policy_hyper(cfg)}
+    def hyper(self, cfg, upto: int | None = None) -> dict:
+        """The traced values of one run: {stage name: values, **policy_hyper(cfg)}; with
+        `upto`, of the stages up to that index only (a unit training a stage that several
+        methods share)."""
+        stages = self.stages if upto is None else self.stages[: upto + 1]
+        return {**{s.name: s.hyper(cfg) for s in stages}, **self.policy_hyper(cfg)}

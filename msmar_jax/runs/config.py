@@ -278,11 +278,19 @@ def resolve(data: dict, source: str, profile: str | None = None, sets=()):
                 f"(profiles: {', '.join(map(_name, names)) or 'none'})"
             )
         data = _merge(data, table[profile])
+    overlay = _method(_with_sets(data, sets), source).overlay
+    if overlay:  # the method's pinned values, over the file and profile, under --set
+        data = _merge(data, overlay)
+    data = _with_sets(data, sets)
+    where = source if not sets else f"{source} (with --set)"
+    return from_dict(_config_class(data, where), data, where)
+
+
+def _with_sets(data: dict, sets) -> dict:
     for text in sets:
         parts, value = parse_set(text)
         data = _apply_set(data, parts, value, text)
-    where = source if not sets else f"{source} (with --set)"
-    return from_dict(_config_class(data, where), data, where)
+    return data
 
 
 def load(path, profile: str | None = None, sets=()):

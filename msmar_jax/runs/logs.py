@@ -39,9 +39,11 @@ class MetricsLog:
             self.run_dir / "metrics.jsonl",
             "".join(run_io.json.dumps(run_io.json_safe(r)) + "\n" for r in self.rows),
         )
-        fields = list(dict.fromkeys(k for r in self.rows for k in r))
+        # per-run lists (a row's "per_run") stay in metrics.jsonl only
+        fields = list(dict.fromkeys(k for r in self.rows for k, v in r.items()
+                                    if not isinstance(v, dict | list)))  # fmt: skip
         buf = io.StringIO()
-        writer = csv.DictWriter(buf, fields)
+        writer = csv.DictWriter(buf, fields, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(self.rows)
         run_io.write_text_atomic(self.run_dir / "metrics.csv", buf.getvalue())

@@ -84,11 +84,14 @@ class RunSpec:
         return RunSpec(tuple(range(cfg.seeds)), hyper, cfg.runs_axis)
 
     @staticmethod
-    def of_configs(method, cfgs: list, seeds: list[int], axis: str = "map") -> RunSpec:
-        """One run per (config, seed) pair: the configs differ in traced values only."""
+    def of_configs(method, cfgs: list, seeds: list[int], axis: str = "map",
+                   upto: int | None = None) -> RunSpec:  # fmt: skip
+        """One run per (config, seed) pair: the configs differ in traced values only
+        (`upto`: the hyper values of the stages up to that index, `Method.hyper`)."""
         if len(cfgs) != len(seeds):
             raise ValueError(f"{len(cfgs)} configs for {len(seeds)} seeds")
-        return RunSpec(tuple(int(s) for s in seeds), stack([method.hyper(c) for c in cfgs]), axis)
+        hyper = stack([method.hyper(c, upto) for c in cfgs])
+        return RunSpec(tuple(int(s) for s in seeds), hyper, axis)
 
     def keys(self, stream: int) -> jax.Array:
         return seed_keys(self.seeds, stream)
@@ -98,8 +101,12 @@ class RunSpec:
 
 
 def init(stage, cfg, spec: RunSpec):
-    """The stage's runners [R] (one compiled call; placed on the runs mesh)."""
-    runners = jax.jit(jax.vmap(functools.partial(stage.init, cfg)))(
+    """The stage's runners [R] (one compiled call; placed on the runs mesh). One run after
+    another (`lax.map`), whatever the runs axis: the same values as vmap, and a vmapped
+    init of the LSTM/RNN encoders (flax `nn.scan`) never finishes on XLA:CPU (jax
+    0.10.2: it waits forever with every thread idle)."""
+    one = functools.partial(stage.init, cfg)
+    runners = jax.jit(lambda keys, hyper: jax.lax.map(lambda a: one(*a), (keys, hyper)))(
         spec.keys(stage.stream), spec.hyper
     )
     return spec.place(runners)

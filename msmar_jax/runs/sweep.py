@@ -186,8 +186,6 @@ def resolve_points(path, profile, sets, overrides_list, seeds: int) -> list[Poin
                 raise ConfigError(f"{exc} [sweep point {i}: {where}]") from None
             raise
         points.append(Point(i, tuple(overrides), cfg))
-    if len({p.cfg.method for p in points}) > 1:
-        raise ConfigError("--grid/--space: every point must have the same method")
     return points
 
 
@@ -213,7 +211,14 @@ def _under(key: str, tables) -> bool:
 
 def stage_keys(method, upto: int) -> set[str]:
     """Top-level keys the result of stage `upto` depends on (its and earlier stages')."""
-    return {"method"} | {k for s in method.stages[: upto + 1] for k in s.keys}
+    return {k for s in method.stages[: upto + 1] for k in s.keys}
+
+
+def stage_chain(method, upto: int) -> list[str]:
+    """The stages (class and name) whose training leads to stage `upto`: two methods
+    whose chains and keys agree share the training (e.g. every method's stage 1)."""
+    return [f"{type(s).__module__}.{type(s).__qualname__}:{s.name}"
+            for s in method.stages[: upto + 1]]  # fmt: skip
 
 
 def _digest(obj) -> str:
@@ -223,7 +228,8 @@ def _digest(obj) -> str:
 def identity(method, cfg, seed: int, upto: int) -> str:
     """Which training of stage `upto` a run needs: equal for runs that share it."""
     keys = stage_keys(method, upto)
-    return _digest([seed, sorted((k, v) for k, v in flat(cfg).items() if k.split(".")[0] in keys)])
+    items = sorted((k, v) for k, v in flat(cfg).items() if k.split(".")[0] in keys)
+    return _digest([seed, stage_chain(method, upto), items])
 
 
 def signature(method, cfg, upto: int | None = None) -> str:
@@ -237,7 +243,8 @@ def signature(method, cfg, upto: int | None = None) -> str:
         if (keys is None or k.split(".")[0] in keys) and not _under(k, method.traced)
         and k != "seeds"
     )  # fmt: skip
-    return _digest([items, [list(s.static(cfg)) for s in stages]])
+    chain = [] if upto is None else stage_chain(method, upto)
+    return _digest([items, chain, [list(s.static(cfg)) for s in stages]])
 
 
 # ------------------------------------------------------------- results store
@@ -335,7 +342,10 @@ def run_unit(task: dict, progress: bool = False) -> dict:
     pad = _pad(len(seeds), devices)
     mesh = spec.runs_mesh(devices) if devices > 1 and len(seeds) >= devices else None
     cfgs, seeds = cfgs + [cfgs[-1]] * pad, seeds + [seeds[-1]] * pad
-    runs = spec.RunSpec.of_configs(method, cfgs, seeds, cfg.runs_axis)
+    upto = None  # a training unit: only its stage's chain (methods may share it)
+    if task["kind"] == "train":
+        upto = [s.name for s in method.stages].index(task["stage"])
+    runs = spec.RunSpec.of_configs(method, cfgs, seeds, cfg.runs_axis, upto)
     runs = dataclasses.replace(runs, mesh=mesh, pad=pad)
     inputs = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], pad, 0)]),
                           task["inputs"])  # fmt: skip
@@ -380,7 +390,8 @@ class Sweep:
     def __init__(self, out, points: list[Point], options: SweepOptions):
         self.out = pathlib.Path(out).resolve()
         self.points, self.opt = points, options
-        self.method = methods.get(points[0].cfg.method)
+        self.methods = {p.index: methods.get(p.cfg.method) for p in points}
+        self.method = self.methods[points[0].index]  # the first point's
         self.runs = [(p, s) for p in points for s in range(options.seeds)]
         have = memory.available_bytes()
         self.limit = options.max_memory or (memory.FRACTION * have if have else float("inf"))
@@ -391,7 +402,9 @@ class Sweep:
     # ------------------------------------------------------------ planning
     def plan_record(self) -> dict:
         return {
-            "method": self.method.name, "seeds": self.opt.seeds, "metric": self.opt.metric,
+            "method": self.method.name if len({m.name for m in self.methods.values()}) == 1
+            else sorted({m.name for m in self.methods.values()}),
+            "seeds": self.opt.seeds, "metric": self.opt.metric,
             "points": [{"index": p.index, "overrides": [list(o) for o in p.overrides],
                         "config": _digest(config.dumps(p.cfg))} for p in self.points],
         }  # fmt: skip
@@ -420,20 +433,38 @@ class Sweep:
     def _result_path(self, stage: str, ident: str) -> pathlib.Path:
         return self.out / "results" / stage / f"{ident}.msgpack"
 
+    def stages_at(self, i: int) -> list[str]:
+        """The names of the points' i-th stages (methods differ from stage 2 on)."""
+        names = [m.stages[i].name for m in self.methods.values() if len(m.stages) > i]
+        return list(dict.fromkeys(names))
+
     def stage_units(self, i: int) -> list[dict]:
-        """The units still to run for stage i (trainings without a stored result)."""
-        stage = self.method.stages[i]
+        """The units still to run for the points' i-th stages (trainings without a stored
+        result), grouped by stage and static signature."""
         needed: dict[str, tuple] = {}
+        runs: dict[str, int] = {}
         for p, seed in self.runs:
-            needed.setdefault(identity(self.method, p.cfg, seed, i), (p, seed))
-        self.sharing[stage.name] = {"runs": len(self.runs), "trainings": len(needed)}
-        todo = {k: v for k, v in needed.items() if not self._result_path(stage.name, k).exists()}
-        groups: dict[str, list] = {}
-        for ident, (p, seed) in todo.items():
-            groups.setdefault(signature(self.method, p.cfg, i), []).append((ident, p, seed))
+            method = self.methods[p.index]
+            if len(method.stages) <= i:
+                continue
+            name = method.stages[i].name
+            runs[name] = runs.get(name, 0) + 1
+            needed.setdefault(identity(method, p.cfg, seed, i), (p, seed))
+        names = [self.methods[p.index].stages[i].name for p, _ in needed.values()]
+        for name in runs:
+            self.sharing[name] = {"runs": runs[name], "trainings": names.count(name)}
+        groups: dict[tuple, list] = {}
+        for ident, (p, seed) in needed.items():
+            method = self.methods[p.index]
+            stage = method.stages[i]
+            if self._result_path(stage.name, ident).exists():
+                continue
+            key = (stage.name, signature(method, p.cfg, i))
+            groups.setdefault(key, []).append((ident, p, seed))
         tasks = []
         for members in groups.values():
             cfg = members[0][1].cfg
+            stage = self.methods[members[0][1].index].stages[i]
             per_run = (
                 stage.memory(cfg, 1) + memory.tree_bytes(run_io.abstract_params(cfg)) // cfg.seeds
             )
@@ -455,20 +486,22 @@ class Sweep:
 
     def _stacked(self, stage_name: str, runs: list) -> object:
         """The stored results [R] of `stage_name` for the runs (point, seed)."""
-        i = [s.name for s in self.method.stages].index(stage_name)
-        stage = self.method.stages[i]
         trees = []
         for p, seed in runs:
-            path = self._result_path(stage_name, identity(self.method, p.cfg, seed, i))
-            trees.append(_load_tree(path, one_result(stage, p.cfg)))
+            method = self.methods[p.index]
+            i = [s.name for s in method.stages].index(stage_name)
+            path = self._result_path(stage_name, identity(method, p.cfg, seed, i))
+            trees.append(_load_tree(path, one_result(method.stages[i], p.cfg)))
         return jax.tree.map(lambda *a: np.stack(a), *trees)
 
     def _params(self, runs: list) -> dict:
-        return {s.name: self._stacked(s.name, runs) for s in self.method.stages}
+        method = self.methods[runs[0][0].index]
+        return {s.name: self._stacked(s.name, runs) for s in method.stages}
 
     def _eval_path(self, stream: str, p: Point, seed: int, episodes: int) -> pathlib.Path:
-        last = len(self.method.stages) - 1
-        ident = _digest([identity(self.method, p.cfg, seed, last), flat(p.cfg), episodes])
+        method = self.methods[p.index]
+        last = len(method.stages) - 1
+        ident = _digest([identity(method, p.cfg, seed, last), flat(p.cfg), episodes])
         return self.out / "results" / stream / f"{ident}.json"
 
     def eval_units(self, stream: str, runs: list) -> list[dict]:
@@ -476,7 +509,7 @@ class Sweep:
         for p, seed in runs:
             episodes = p.cfg.eval_episodes
             if not self._eval_path(stream, p, seed, episodes).exists():
-                groups.setdefault(signature(self.method, p.cfg), []).append((p, seed))
+                groups.setdefault(signature(self.methods[p.index], p.cfg), []).append((p, seed))
         tasks = []
         for members in groups.values():
             cfg = members[0][0].cfg
@@ -528,7 +561,7 @@ class Sweep:
         if task["kind"] != "train":
             return 0
         cfg = self.points[task["runs"][0]["point"]].cfg
-        stage = self.method.stage(task["stage"])
+        stage = self.methods[task["runs"][0]["point"]].stage(task["stage"])
         chunks = sum(b.chunks for b in stage.blocks(cfg))
         return len(task["runs"]) * chunks * stage.env_steps(cfg)
 
@@ -553,17 +586,29 @@ class Sweep:
             out.append(json.loads(path.read_text()))
         return out
 
+    def train(self, engine) -> None:
+        """Every stage of every run, stage index by stage index (stage i of every method
+        after stage i - 1 of every method), skipping trainings already stored."""
+        depth = max(len(m.stages) for m in self.methods.values())
+        for i in range(depth):
+            tasks = self.stage_units(i)
+            for name in self.stages_at(i):
+                share = self.sharing[name]
+                todo = sum(t["stage"] == name for t in tasks)
+                self._say(f"stage {name}: {share['trainings']} trainings for "
+                          f"{share['runs']} runs, {todo} units to run")  # fmt: skip
+            self._run_units(engine, tasks, f"stage {'/'.join(self.stages_at(i))}")
+
+    def evaluate(self, engine, stream: str, runs: list, what: str) -> None:
+        """Evaluate the runs (point, seed) on `stream`'s keys (stored ones skipped)."""
+        self._run_units(engine, self.eval_units(stream, runs), what)
+
     def run(self, engine, resume: bool = False) -> dict:
         from msmar_jax.runs import sweep_report
 
         self.check_plan(resume)
         t0 = time.perf_counter()
-        for i, stage in enumerate(self.method.stages):
-            tasks = self.stage_units(i)
-            share = self.sharing[stage.name]
-            self._say(f"stage {stage.name}: {share['trainings']} trainings for "
-                      f"{share['runs']} runs, {len(tasks)} units to run")  # fmt: skip
-            self._run_units(engine, tasks, f"stage {stage.name}")
+        self.train(engine)
         self._run_units(engine, self.eval_units(STREAM_VALIDATION, self.runs), "validation")
         per_point = {p.index: self._aggregates(STREAM_VALIDATION, p) for p in self.points}
         best = sweep_report.best_point(self.points, per_point, self.opt.metric)

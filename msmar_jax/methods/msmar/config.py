@@ -1,5 +1,7 @@
 """MSMAR's config (DESIGN.md §3.5, §4): the three stages, their budgets, the switch and
-the evaluation, for many seeds at once. experiments/configs/msmar.toml is this dataclass
+the evaluation, for many seeds at once; every method's config (the baselines and
+msmar_spec share stage 1, and MSMAR's budgets set theirs), so one file serves them all
+and the baselines' tables are here too. experiments/configs/msmar.toml is this dataclass
 as TOML (`msmar_jax.runs.config`)."""
 
 from __future__ import annotations
@@ -8,9 +10,9 @@ import dataclasses
 
 import envs
 from msmar_jax.core import checks, ddpg
+from msmar_jax.methods import from_pursuit
 from msmar_jax.methods.msmar import discriminator, recovery
 
-METHODS = ("msmar",)  # the baselines of DESIGN.md §3.6 are not implemented yet
 PURSUIT_DEMOS = ("lead", "random")
 RUNS_AXES = ("map", "vmap")
 RECOVERY_DEMOS = ("shield", "random")
@@ -78,9 +80,17 @@ class PipelineConfig:
     eval_evader: str = "flee"
     eval_episodes: int = 512
     eval_pursuit_evaders: tuple[str, ...] = ("straight", "flee", "advantage")
+    # the trained baselines (methods negative_reward, primal_dual; DESIGN.md §3.6): their
+    # learner (shapes as the recovery learner's), its traced values, their objectives
+    baseline: from_pursuit.BaselineConfig = from_pursuit.BaselineConfig()
+    baseline_hyper: ddpg.HyperConfig = ddpg.HyperConfig(actor_lr=1e-4)
+    negative_reward: from_pursuit.NegativeRewardSettings = from_pursuit.NegativeRewardSettings()
+    primal_dual: from_pursuit.PrimalDualSettings = from_pursuit.PrimalDualSettings()
 
     def __post_init__(self):
-        checks.one_of(self, "method", METHODS)
+        from msmar_jax import methods
+
+        checks.one_of(self, "method", methods.NAMES)
         checks.one_of(self, "runs_axis", RUNS_AXES)
         checks.one_of(self, "pursuit_demo", PURSUIT_DEMOS)
         checks.one_of(self, "recovery_demo", RECOVERY_DEMOS)
@@ -112,6 +122,9 @@ class PipelineConfig:
                 f"recovery.ddpg.max_obstacles={self.recovery.ddpg.max_obstacles} (one env)"
             )
         self._check_slots()
+        check = methods.get(self.method).check
+        if check is not None:
+            check(self)
 
     def _check_slots(self) -> None:
         """Enough obstacle slots for both scenarios and every curriculum level (found

@@ -351,6 +351,9 @@ def train(cfg, runner: DiscRunner, frozen: dict, hyper: dict, level_params):
     return DiscRunner(runner.key, d_params), {"losses": losses, "test": test, "g": g_rows}
 
 
+CURVE_POINTS = 50  # points of each run's fitting-loss curve in its metrics row
+
+
 @dataclasses.dataclass(frozen=True)
 class DiscriminatorStage:
     """Stage 2 (DESIGN.md §3.3): one chunk that trains the discriminator and scores the
@@ -406,6 +409,12 @@ class DiscriminatorStage:
             "disc_loss_start": float(losses[:, :k].mean()),
             "disc_loss": float(losses[:, -k:].mean()),
             **{name: float(jnp.mean(v)) for name, v in scores.items()},
+        }
+        every = max(1, losses.shape[1] // CURVE_POINTS)  # each run's loss curve, subsampled
+        row["per_run"] = {
+            "disc_loss": [float(x) for x in losses[:, -k:].mean(1)],
+            "loss_curve_steps": list(range(0, losses.shape[1], every)),
+            "loss_curve": [[float(x) for x in run[::every]] for run in losses],
         }
         eps = np.asarray(jax.device_get(epsilon))
         same = np.all(eps == np.float32(cfg.switch.epsilon))  # msmar train: the config's

@@ -1,0 +1,243 @@
+"""The trained baselines' stage (DESIGN.md §3.6): one DDPG policy that starts from the
+stage-1 pursuit policy and is trained in the obstacle curriculum of MSMAR's stage 3, with
+the same number of env steps as MSMAR's stages 2 and 3 together. `negative_reward` and
+`primal_dual` are this stage with their own objective (a `Objective` of plain functions).
+
+Starting from the pursuit policy: the baseline actor sees the obstacles (the recovery
+learner's shapes: the attention encoder over the obstacle slots), the pursuit actor the
+ego features only. `warm_start` copies the pursuit actor's layers into the baseline
+actor and zeroes the first layer's weights on the encoder's features, so the baseline
+acts exactly as the pursuit policy at its first step and learns to use the obstacles
+from there (the encoder gets gradients through those rows). The critic starts fresh.
+The warm-up chunks act with that policy plus exploration noise and fill the replay.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from msmar_jax.core import checks, ddpg, rollout
+from msmar_jax.methods.base import Block, Policy
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineConfig:
+    """The baseline learner's static shapes: by default those of MSMAR's recovery learner
+    (attention encoder, 16 envs, one update per env step). Its hidden widths must equal
+    the pursuit actor's (the warm start copies its layers)."""
+
+    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class NegativeRewardSettings:
+    """kappa: the weight of the clamped failure margin g_clamped(s') = max(g(s'), 0)
+    subtracted from the reward (traced)."""
+
+    kappa: float = 1.0
+
+    def __post_init__(self):
+        checks.in_range(self, "kappa", 0.0, 1e6)
+
+
+@dataclasses.dataclass(frozen=True)
+class PrimalDualSettings:
+    """The dual variable (authors' values): lambda starts at lambda_init, moves by
+    lambda_lr x (episode cost - cost_limit) at each step where episodes end (their mean
+    cost, in danger steps per episode), clipped to [0, lambda_max]; cost_gamma discounts
+    the cost critic. All but lambda_init are traced."""
+
+    lambda_init: float = 0.95
+    lambda_lr: float = 1e-3
+    cost_limit: float = 0.5
+    lambda_max: float = 100.0
+    cost_gamma: float = 0.99
+
+    def __post_init__(self):
+        checks.in_range(self, "lambda_init", 0.0, 1e6)
+        checks.in_range(self, "lambda_lr", 0.0, 1e3)
+        checks.in_range(self, "cost_limit", 0.0, 1e6)
+        checks.in_range(self, "lambda_max", 0.0, 1e6)
+        checks.in_range(self, "cost_gamma", 0.0, 1.0, hi_open=True)
+        if self.lambda_init > self.lambda_max:
+            raise ValueError(f"primal_dual.lambda_init={self.lambda_init} must be <= "
+                             f"primal_dual.lambda_max={self.lambda_max}")  # fmt: skip
+
+
+def warm_start(pursuit_actor, actor):
+    """`actor` (params of an actor with an obstacle encoder) acting exactly as
+    `pursuit_actor` (params of the same widths without one): its MLP layers are the
+    pursuit actor's, the first layer's rows for the encoder's features are zero; the
+    encoder's own params are kept."""
+    mine, theirs = actor["params"]["MLP_0"], pursuit_actor["params"]["MLP_0"]
+    layers = dict(theirs)
+    first = mine["Dense_0"]["kernel"]
+    ego = theirs["Dense_0"]["kernel"]
+    kernel = jnp.zeros_like(first).at[: ego.shape[0]].set(ego)
+    layers["Dense_0"] = {"kernel": kernel, "bias": theirs["Dense_0"]["bias"]}
+    return {"params": {**actor["params"], "MLP_0": layers}}
+
+
+def budget_chunks(cfg, envs_per_seed: int) -> int:
+    """Chunks of the baseline (warm-up included) for the env steps of MSMAR's stages 2
+    (the discriminator's training rollouts: levels x rollout_envs x rollout_steps) and 3
+    (its warm-up and learning chunks), rounded up to whole chunks."""
+    disc = len(cfg.levels) * cfg.disc.rollout_envs * cfg.disc.rollout_steps
+    recovery_chunks = cfg.recovery_warmup_chunks + len(cfg.levels) * cfg.recovery_chunks_per_level
+    recovery = recovery_chunks * cfg.chunk_steps * cfg.recovery.ddpg.envs_per_seed
+    return math.ceil((disc + recovery) / (cfg.chunk_steps * envs_per_seed))
+
+
+def budget_blocks(cfg, envs_per_seed: int) -> list[Block]:
+    """The warm-up chunks of stage 3 at the first level, then the rest of the budget
+    spread over the curriculum levels (earlier levels get the remainder)."""
+    warm = cfg.recovery_warmup_chunks
+    learn = max(budget_chunks(cfg, envs_per_seed) - warm, 0)
+    n = len(cfg.levels)
+    per = [learn // n + (1 if i < learn % n else 0) for i in range(n)]
+    return [Block(False, warm, cfg.levels[0])] + [
+        Block(True, k, lv) for k, lv in zip(per, cfg.levels, strict=True) if k
+    ]
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """What a baseline changes: `transition(cfg, hyper, state, action, stepped)` -> the
+    stored `ddpg.Transition` (its reward, maybe a cost); `update(step, learner, buf, key,
+    hyper, state, stepped)` the learning of one env step (None: DDPG on the reward);
+    `init_learner(cfg, key, ddpg_state)` wraps a fresh DDPG state (None: as it is);
+    `actor_of(learner)` / `with_actor(learner, params)` reach the actor inside it."""
+
+    transition: Callable
+    update: Callable | None = None
+    init_learner: Callable | None = None
+    actor_of: Callable = lambda learner: learner.actor_params
+    with_actor: Callable = lambda learner, p: learner.replace(actor_params=p,
+                                                               target_actor_params=p)  # fmt: skip
+    report: Callable | None = None  # extra per-run row fields (learner [R]) -> dict
+
+
+def act(spec, runner, frozen, hyper, env_params, key):
+    """The baseline's actor with exploration noise (warm-up too: it starts as the pursuit
+    policy, so its warm-up fills the replay with the pursuit policy's noisy actions)."""
+    stage, cfg = spec.options
+    actor = stage.objective.actor_of(runner.learner)
+    action = cfg.baseline.ddpg.actor().apply(actor, runner.env_state.obs)
+    return ddpg.explore(key, action, hyper[stage.name].ddpg.noise_std), None, {}
+
+
+def make_transition(spec, hyper, env_params, state, action, stepped):
+    stage, cfg = spec.options
+    return stage.objective.transition(cfg, hyper[stage.name], state, action, stepped)
+
+
+def _warm_then_chunk(stage, spec, steps, runner, frozen, hyper, env_params):
+    """A warm-up chunk: first set the actor (and its target) to the warm start from the
+    frozen pursuit policy (idempotent: nothing learns in warm-up), then the chunk."""
+    obj = stage.objective
+    start = warm_start(frozen["pursuit"], obj.actor_of(runner.learner))
+    runner = runner.replace(learner=obj.with_actor(runner.learner, start))
+    return rollout.chunk(spec, steps, runner, frozen, hyper, env_params)
+
+
+@dataclasses.dataclass(frozen=True)
+class FromPursuitStage(rollout.DDPGStage):
+    """A baseline's one trained stage: reads the pursuit policy, trains in `train_scenario`
+    over the curriculum `levels` for MSMAR's stage-2+3 env steps (`budget_blocks`)."""
+
+    name: str
+    stream: int
+    objective: Objective
+    hyper_of: Callable  # cfg -> the stage's traced values (a pytree with a `.ddpg` Hyper)
+    keys: tuple[str, ...]
+    traced: tuple[str, ...]
+    reads: tuple[str, ...] = ("pursuit",)
+    summary_key: str | None = None
+
+    def blocks(self, cfg) -> list[Block]:
+        return budget_blocks(cfg, cfg.baseline.ddpg.envs_per_seed)
+
+    def hyper(self, cfg):
+        return self.hyper_of(cfg)
+
+    def init(self, cfg, key, hyper) -> rollout.Runner:
+        env = cfg.train_env()
+        first = envs.curriculum_params(env.params, cfg.levels[0])
+        k_init, k_learner = jax.random.split(key)
+        example = functools.partial(self._example, cfg)
+        runner = rollout.init_runner(k_init, env, cfg.baseline.ddpg, first, example)
+        if self.objective.init_learner is not None:
+            runner = runner.replace(
+                learner=self.objective.init_learner(cfg, k_learner, runner.learner)
+            )
+        return runner
+
+    def _example(self, cfg, state, action, stepped):
+        return self.objective.transition(cfg, self.hyper_of(cfg), state, action, stepped)
+
+    def chunk(self, cfg, learn: bool):
+        spec = rollout.Step(cfg.train_env(), cfg.baseline.ddpg, learn, act, make_transition,
+                            self._learner_hyper, options=(self, cfg), averaged=("danger",),
+                            update=self.objective.update)  # fmt: skip
+        if learn:
+            return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
+        return functools.partial(_warm_then_chunk, self, spec, cfg.chunk_steps)
+
+    def _learner_hyper(self, hyper):
+        return hyper[self.name].ddpg, None
+
+    def env_params(self, cfg, level):
+        return envs.curriculum_params(cfg.train_env().params, level)
+
+    def ddpg_config(self, cfg) -> ddpg.DDPGConfig:
+        return cfg.baseline.ddpg
+
+    def result(self, runner: rollout.Runner):
+        return self.objective.actor_of(runner.learner)
+
+    def watched(self, runner: rollout.Runner):
+        return runner.learner
+
+    def report(self, cfg, runner, metrics, hyper):
+        row = rollout.chunk_row(runner, metrics)
+        if self.objective.report is not None:
+            extra = self.objective.report(runner.learner)
+            row.update({k: float(jnp.mean(v)) for k, v in extra.items()})
+            row["per_run"].update({k: [float(x) for x in v] for k, v in extra.items()})
+        return row, None
+
+    def policy(self, record: str) -> Policy:
+        """How the method acts at evaluation: the trained actor alone."""
+        return Policy(record, functools.partial(_act_alone, self.name), ("pursuit", self.name))
+
+
+def _act_alone(stage_name: str, cfg, params: dict, hyper: dict, obs, g):
+    action = cfg.baseline.ddpg.actor().apply(params[stage_name], obs)
+    return action, jnp.zeros(obs.shape[:-1], bool)
+
+
+def check_config(cfg) -> None:
+    """The baseline learner must see the same obstacle slots as the env and have the
+    pursuit actor's widths (the warm start)."""
+    b = cfg.baseline.ddpg
+    if b.encoder is None:
+        raise ValueError("baseline.ddpg.encoder must be one of attention, lstm, mlp, rnn "
+                         "(the baseline policy must see the obstacles)")  # fmt: skip
+    if b.max_obstacles != cfg.recovery.ddpg.max_obstacles:
+        raise ValueError(
+            f"baseline.ddpg.max_obstacles={b.max_obstacles} must equal "
+            f"recovery.ddpg.max_obstacles={cfg.recovery.ddpg.max_obstacles} (one env)"
+        )
+    if tuple(b.actor_hidden) != tuple(cfg.pursuit.actor_hidden):
+        raise ValueError(
+            f"baseline.ddpg.actor_hidden={list(b.actor_hidden)} must equal "
+            f"pursuit.actor_hidden={list(cfg.pursuit.actor_hidden)} (it starts from that actor)"
+        )
+    checks.int_in(b, 1, checks.ENVS, "envs_per_seed")

@@ -1,0 +1,21 @@
+"""MSMAR exactly as DESIGN.md §3.4 specifies its recovery stage: no behaviour-cloning
+term (recovery.bc_weight = 0), the spec's uniform random warm-up actions (recovery_demo =
+"random") and no closing term, so the effect of the default's departures is a row of its
+own. Stages 1 and 2 are MSMAR's and shared with it (same keys, same stages); only stage 3
+trains again.
+
+The method's `overlay` sets those three values over the config file and its profile
+(the file's `bc_weight = 0.4` is the default method's); `--set` still wins, and then the
+run is no longer the spec's."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from msmar_jax.methods.msmar import METHOD as MSMAR
+
+NAME = "msmar_spec"
+OVERLAY = {"recovery": {"bc_weight": 0.0, "closing_weight": 0.0}, "recovery_demo": "random"}
+
+
+METHOD = dataclasses.replace(MSMAR, name=NAME, overlay=OVERLAY)

@@ -1,0 +1,126 @@
+"""The baselines and msmar_spec as methods (DESIGN.md §3.6): their configs, the stage
+sharing across methods, the warm start from the pursuit policy, the matched budget and
+the negative reward, each against an oracle (the pursuit actor itself, hand sums)."""
+
+from __future__ import annotations
+
+import pathlib
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from msmar_jax import methods
+from msmar_jax.core import ddpg
+from msmar_jax.methods import from_pursuit
+from msmar_jax.methods.msmar.config import PipelineConfig
+from msmar_jax.runs import config, sweep
+
+CONFIG = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "configs" / "msmar.toml"
+
+
+def _cfg(*sets, profile="full"):
+    return config.load(CONFIG, profile, list(sets))
+
+
+def test_every_method_reads_the_one_config_file():
+    for name in methods.NAMES:
+        cfg = _cfg(f"method={name}")
+        assert cfg.method == name
+        assert [s.name for s in methods.get(name).stages][0] == "pursuit"
+    with pytest.raises(config.ConfigError, match="method='dqn' must be one of 'msmar'"):
+        _cfg("method=dqn")
+
+
+def test_msmar_spec_pins_the_spec_recovery_stage_over_the_file():
+    base = _cfg()
+    assert base.recovery.bc_weight == 0.4 and base.recovery_demo == "shield"
+    spec = _cfg("method=msmar_spec")
+    assert spec.recovery.bc_weight == 0.0 and spec.recovery_demo == "random"
+    assert spec.recovery.closing_weight == 0.0
+    # --set still wins over the method's overlay
+    assert _cfg("method=msmar_spec", "recovery.bc_weight=0.3").recovery.bc_weight == 0.3
+
+
+def test_stage_one_and_two_are_shared_across_methods_and_stage_three_is_not():
+    cfgs = {n: _cfg(f"method={n}") for n in methods.NAMES}
+    ident = {n: [sweep.identity(methods.get(n), c, 0, i) for i in range(len(methods.get(n).stages))]
+             for n, c in cfgs.items()}  # fmt: skip
+    firsts = {v[0] for v in ident.values()}
+    assert len(firsts) == 1  # every method's stage 1: one training per seed
+    assert ident["msmar"][1] == ident["msmar_spec"][1]  # MSMAR's discriminator shared
+    assert ident["msmar"][2] != ident["msmar_spec"][2]  # the recovery stage is not
+    assert ident["negative_reward"][1] != ident["primal_dual"][1]
+    assert sweep.identity(methods.get("msmar"), cfgs["msmar"], 1, 0) != ident["msmar"][0]
+    # a single-step discriminator is another stage-2 training, stage 1 still shared
+    n1 = _cfg("disc.n_heads=1")
+    assert sweep.identity(methods.get("msmar"), n1, 0, 0) == ident["msmar"][0]
+    assert sweep.identity(methods.get("msmar"), n1, 0, 1) != ident["msmar"][1]
+    # the baselines' tables never change MSMAR's identities (they are not its keys)
+    k = _cfg("negative_reward.kappa=3.0", "primal_dual.cost_limit=2.0")
+    assert [sweep.identity(methods.get("msmar"), k, 0, i) for i in range(3)] == ident["msmar"]
+
+
+def test_the_baseline_starts_exactly_as_the_pursuit_policy():
+    cfg = PipelineConfig(method="negative_reward")
+    env = cfg.train_env()
+    obs = jax.random.normal(jax.random.PRNGKey(1), (32, env.observation_size))
+    pursuit = cfg.pursuit.actor().init(jax.random.PRNGKey(2), obs[:1])
+    mine = cfg.baseline.ddpg.actor().init(jax.random.PRNGKey(3), obs[:1])
+    start = from_pursuit.warm_start(pursuit, mine)
+    want = cfg.pursuit.actor().apply(pursuit, obs)
+    got = cfg.baseline.ddpg.actor().apply(start, obs)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    assert not np.allclose(cfg.baseline.ddpg.actor().apply(mine, obs), want, atol=1e-3)
+    # the obstacles still reach the actor's gradient (the zeroed rows learn)
+    loss = lambda p: jnp.sum(cfg.baseline.ddpg.actor().apply(p, obs))  # noqa: E731
+    g = jax.grad(loss)(start)["params"]["MLP_0"]["Dense_0"]["kernel"]
+    assert float(jnp.abs(g[envs.EGO_SIZE :]).sum()) > 0
+
+
+def test_the_baselines_get_msmars_stage_two_and_three_env_steps():
+    cfg = _cfg()
+    disc = 4 * 64 * 1000  # levels x rollout envs x rollout steps
+    recovery = (4 + 4 * 20) * 250 * 16  # (warm-up + levels x chunks) x chunk steps x envs
+    assert from_pursuit.budget_chunks(cfg, 16) == (disc + recovery) // (250 * 16) == 148
+    blocks = from_pursuit.budget_blocks(cfg, 16)
+    assert [(b.learn, b.chunks, b.level) for b in blocks] == [
+        (False, 4, 0), (True, 36, 0), (True, 36, 1), (True, 36, 2), (True, 36, 3)]  # fmt: skip
+    stage = methods.get("negative_reward").stages[1]
+    steps = sum(b.chunks for b in stage.blocks(cfg)) * stage.env_steps(cfg)
+    assert steps == disc + recovery
+    odd = _cfg("disc.rollout_steps=999")  # not a whole number of chunks: rounded up
+    assert from_pursuit.budget_chunks(odd, 16) == 148
+    assert sum(b.chunks for b in from_pursuit.budget_blocks(odd, 16)) == 148
+
+
+def test_negative_reward_is_r_minus_kappa_clamped_g():
+    from msmar_jax.methods import negative_reward
+
+    hyper = negative_reward.NegativeRewardHyper(ddpg.Hyper.make(), jnp.float32(2.5))
+    r = np.array([0.3, -1.0, 0.7, 0.0], np.float32)
+    g = np.array([-0.4, 0.2, 1.3, 0.0], np.float32)
+    stepped = types.SimpleNamespace(reward=jnp.asarray(r), metrics={"g": jnp.asarray(g)})
+    want = [0.3 - 0.0, -1.0 - 2.5 * 0.2, 0.7 - 2.5 * 1.3, 0.0]
+    np.testing.assert_allclose(negative_reward.reward(hyper, stepped), want, rtol=1e-6)
+
+
+def test_primal_dual_cost_is_one_in_danger():
+    from msmar_jax.methods import primal_dual
+
+    stepped = types.SimpleNamespace(metrics={"g": jnp.asarray([-0.1, 0.0, 1e-6, 2.0])})
+    np.testing.assert_array_equal(primal_dual.cost(stepped), [0.0, 0.0, 1.0, 1.0])
+
+
+def test_baseline_config_errors_name_the_key():
+    with pytest.raises(config.ConfigError, match=r"baseline\.ddpg\.actor_hidden=\[64\] must equal"):
+        _cfg("method=primal_dual", "baseline.ddpg.actor_hidden=[64]")
+    with pytest.raises(config.ConfigError, match="baseline.ddpg.encoder must be one of"):
+        _cfg("method=negative_reward", "baseline.ddpg.encoder=none")
+    with pytest.raises(config.ConfigError, match="primal_dual.lambda_init=5.0 must be <="):
+        _cfg("method=primal_dual", "primal_dual.lambda_init=5.0", "primal_dual.lambda_max=1.0")
+    # a msmar run does not check the baselines' learner
+    assert _cfg("baseline.ddpg.actor_hidden=[64]").method == "msmar"

@@ -1,0 +1,146 @@
+"""`msmar reproduce` end to end on the tiny config: Table 2's five methods (msmar,
+pursuit_only, negative_reward, primal_dual, msmar_spec) train with shared stages, are
+evaluated on the same test keys and tabulated; an interrupted reproduction re-invoked
+trains only what is missing, and a finished one re-invoked trains nothing and writes the
+same table; the figures are drawn from its records."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from msmar_jax.runs import engines, evaluate, reproduce
+
+ENTRIES = ["msmar", "pursuit_only", "negative_reward", "primal_dual", "msmar_spec"]
+
+
+def _reproduce(work, out, *extra, **popen):
+    root, env = work
+    cmd = [sys.executable, "-m", "msmar_jax", "reproduce", "table2", str(root / "tiny.toml"),
+           "--out", str(out), *extra]  # fmt: skip
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **popen)  # fmt: skip
+
+
+def _finish(proc, timeout=900):
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err
+    return out, err
+
+
+@pytest.fixture(scope="module")
+def reproduced(work, tmp_path_factory):
+    """A tiny Table 2 reproduction, killed (-9) once stage 1 is stored, then re-invoked
+    to the end, then re-invoked once more: (folder, stderr of the 2nd and 3rd calls)."""
+    out = tmp_path_factory.mktemp("reproduce") / "rep"
+    proc = _reproduce(work, out)
+    deadline = time.time() + 600
+    while len(list((out / "results" / "pursuit").glob("*.msgpack"))) < 2:
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.time() < deadline
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (out / "table2.json").exists()
+    _, second = _finish(_reproduce(work, out))
+    _, third = _finish(_reproduce(work, out))
+    return out, second, third
+
+
+def test_table2_rows_are_every_method_on_the_same_keys(reproduced):
+    out, _, _ = reproduced
+    table = json.loads((out / "table2.json").read_text())
+    assert [r["name"] for r in table["rows"]] == ENTRIES
+    assert table["seeds"] == 2 and table["episodes"] == 4
+    for row in table["rows"]:
+        assert len(row["per_seed"]) == 2
+        for name, m in row["metrics"].items():
+            if name == "success_time_s":
+                continue
+            assert 0.0 <= m["mean"] <= 1.0, (row["name"], name, m)
+            assert 0.0 <= m["ci95"][0] <= m["mean"] <= m["ci95"][1] <= 1.0, (row["name"], name)
+        for seed in row["per_seed"]:
+            assert set(evaluate.METRICS) <= set(seed)
+        if row["name"] == "msmar":
+            assert row["paired"] is None
+            continue
+        for name, p in row["p_improve"].items():
+            assert 0.0 <= p["ci95"][0] <= p["mean"] <= p["ci95"][1] <= 1.0, (row["name"], name)
+        ref = next(r for r in table["rows"] if r["name"] == "msmar")
+        for name, d in row["paired"].items():  # paired by seed: the mean of the differences
+            want = np.mean([a[name] - b[name] for a, b in zip(row["per_seed"], ref["per_seed"],
+                                                               strict=True)])  # fmt: skip
+            assert math.isclose(d["mean"], want, abs_tol=1e-12), (row["name"], name)
+    # pursuit_only is MSMAR's own stage-1 policy: MSMAR's pursuit policy never switches
+    pursuit = next(r for r in table["rows"] if r["name"] == "pursuit_only")
+    assert all(s["recovery_fraction"] == 0.0 for s in pursuit["per_seed"])
+    md = (out / "table2.md").read_text()
+    for label in ("negative reward", "primal-dual", "pursuit only", "msmar_spec"):
+        assert label in md
+    assert len((out / "table2.csv").read_text().splitlines()) == 1 + len(ENTRIES)
+
+
+def test_stages_are_shared_across_methods(reproduced):
+    out, _, _ = reproduced
+    record = json.loads((out / reproduce.RECORD).read_text())
+    share = record["sharing"]
+    assert share["pursuit"] == {"runs": 10, "trainings": 2}  # five methods, one stage 1
+    assert share["disc"] == {"runs": 4, "trainings": 2}  # msmar and msmar_spec: one stage 2
+    assert share["recovery"] == {"runs": 4, "trainings": 4}
+    assert share["negative_reward"] == share["primal_dual"] == {"runs": 2, "trainings": 2}
+    for name in ENTRIES:
+        entry = record["entries"][name]
+        assert entry["wall_s"] > 0 and "pursuit" in entry["stage_wall_s"]
+
+
+def test_an_interrupted_reproduction_does_not_retrain_finished_runs(reproduced):
+    _, second, third = reproduced
+    assert "stage pursuit: 2 trainings for 10 runs, 0 units to run" in second
+    assert "stage disc: 2 trainings for 4 runs, 1 units to run" in second
+    for stage in ("pursuit", "disc", "recovery", "negative_reward", "primal_dual"):
+        assert f"stage {stage}: " in third
+        line = next(x for x in third.splitlines() if f"stage {stage}: " in x)
+        assert line.endswith("0 units to run"), line
+    assert "unit 1/" not in third  # nothing trained or evaluated again
+
+
+def test_the_primal_dual_multiplier_moves_within_its_bounds(reproduced):
+    out, _, _ = reproduced
+    rows = []
+    for unit in (out / "units").glob("train-primal_dual-*"):
+        rows += [json.loads(x) for x in (unit / "metrics.jsonl").read_text().splitlines()]
+    lam = np.asarray([r["per_run"]["lambda"] for r in rows if r["learn"]])
+    assert lam.shape[1] == 2 and np.all((lam >= 0.0) & (lam <= 100.0))
+    assert not np.all(lam == np.float32(0.95))  # the dual ascent acted
+
+
+def test_the_figures_of_a_finished_reproduction(reproduced, work):
+    from msmar_jax.cli import reproduce_figures
+
+    out, _, _ = reproduced
+    root, _ = work
+    rep = reproduce.Reproduction(root / "tiny.toml", None, None, out, progress=False)
+    rep.run("table2", engines.LocalEngine(progress=False))  # all stored: nothing trains
+    fig = reproduce_figures.training_figure(rep)
+    axes = [a for a in fig.axes if a.get_title()]
+    assert len(axes) == 5
+    for ax in axes:  # MSMAR's curve and its band over the two seeds
+        assert len(ax.get_lines()) == 1 and len(ax.collections) == 1
+    pursuit = axes[0].get_lines()[0].get_ydata()
+    x, runs = rep.curves(rep.sweep, rep.by_name["msmar"], "pursuit", "reward")
+    np.testing.assert_allclose(pursuit, runs.mean(0))
+    figs = reproduce_figures.write_all(rep)
+    names = sorted(p.name for p in figs["files"])
+    assert names == ["fig2_cylinders.png", "fig2_spheres_paper.png", "fig3_training.png",
+                     "fig4_ablation.png"]  # fmt: skip
+    for p in figs["files"]:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    speed = figs["learning_speed"]["entries"]
+    assert list(speed) == ["msmar"] and len(speed["msmar"]["auc_danger"]) == 2
