@@ -38,7 +38,7 @@ def _finish(proc, timeout=900):
 @pytest.fixture(scope="module")
 def reproduced(work, tmp_path_factory):
     """A tiny Table 2 reproduction, killed (-9) once stage 1 is stored, then re-invoked
-    to the end, then re-invoked once more: (folder, stderr of the 2nd and 3rd calls)."""
+    to the end: (folder, stderr of the second call)."""
     out = tmp_path_factory.mktemp("reproduce") / "rep"
     proc = _reproduce(work, out)
     deadline = time.time() + 600
@@ -50,12 +50,11 @@ def reproduced(work, tmp_path_factory):
     proc.wait()
     assert not (out / "table2.json").exists()
     _, second = _finish(_reproduce(work, out))
-    _, third = _finish(_reproduce(work, out))
-    return out, second, third
+    return out, second
 
 
 def test_table2_rows_are_every_method_on_the_same_keys(reproduced):
-    out, _, _ = reproduced
+    out, _ = reproduced
     table = json.loads((out / "table2.json").read_text())
     assert [r["name"] for r in table["rows"]] == ENTRIES
     assert table["seeds"] == 2 and table["episodes"] == 4
@@ -88,7 +87,7 @@ def test_table2_rows_are_every_method_on_the_same_keys(reproduced):
 
 
 def test_stages_are_shared_across_methods(reproduced):
-    out, _, _ = reproduced
+    out, _ = reproduced
     record = json.loads((out / reproduce.RECORD).read_text())
     share = record["sharing"]
     assert share["pursuit"] == {"runs": 10, "trainings": 2}  # five methods, one stage 1
@@ -101,18 +100,13 @@ def test_stages_are_shared_across_methods(reproduced):
 
 
 def test_an_interrupted_reproduction_does_not_retrain_finished_runs(reproduced):
-    _, second, third = reproduced
+    _, second = reproduced
     assert "stage pursuit: 2 trainings for 10 runs, 0 units to run" in second
     assert "stage disc: 2 trainings for 4 runs, 1 units to run" in second
-    for stage in ("pursuit", "disc", "recovery", "negative_reward", "primal_dual"):
-        assert f"stage {stage}: " in third
-        line = next(x for x in third.splitlines() if f"stage {stage}: " in x)
-        assert line.endswith("0 units to run"), line
-    assert "unit 1/" not in third  # nothing trained or evaluated again
 
 
 def test_the_primal_dual_multiplier_moves_within_its_bounds(reproduced):
-    out, _, _ = reproduced
+    out, _ = reproduced
     rows = []
     for unit in (out / "units").glob("train-primal_dual-*"):
         rows += [json.loads(x) for x in (unit / "metrics.jsonl").read_text().splitlines()]
@@ -121,21 +115,36 @@ def test_the_primal_dual_multiplier_moves_within_its_bounds(reproduced):
     assert not np.all(lam == np.float32(0.95))  # the dual ascent acted
 
 
-def test_the_figures_of_a_finished_reproduction(reproduced, work):
+def test_a_finished_reproduction_reruns_nothing_and_draws_its_figures(reproduced, work, capsys):
     from msmar_jax.cli import reproduce_figures
 
-    out, _, _ = reproduced
+    out, _ = reproduced
     root, _ = work
-    rep = reproduce.Reproduction(root / "tiny.toml", None, None, out, progress=False)
-    rep.run("table2", engines.LocalEngine(progress=False))  # all stored: nothing trains
+    before = (out / "table2.json").read_text()
+    rep = reproduce.Reproduction(root / "tiny.toml", None, None, out)
+    rep.run("table2", engines.LocalEngine(progress=False))
+    said = capsys.readouterr().err
+    for stage in ("pursuit", "disc", "recovery", "negative_reward", "primal_dual"):
+        line = next(x for x in said.splitlines() if f"stage {stage}: " in x)
+        assert line.endswith("0 units to run"), line
+    assert "unit 1/" not in said  # nothing trained or evaluated again
+    assert (out / "table2.json").read_text() == before
     fig = reproduce_figures.training_figure(rep)
     axes = [a for a in fig.axes if a.get_title()]
     assert len(axes) == 5
-    for ax in axes:  # MSMAR's curve and its band over the two seeds
-        assert len(ax.get_lines()) == 1 and len(ax.collections) == 1
-    pursuit = axes[0].get_lines()[0].get_ydata()
-    x, runs = rep.curves(rep.sweep, rep.by_name["msmar"], "pursuit", "reward")
-    np.testing.assert_allclose(pursuit, runs.mean(0))
+    msmar = rep.by_name["msmar"]
+    for ax, (stage, metric) in zip(axes, [("pursuit", "reward"), ("pursuit", "success"),
+                                          None, ("recovery", "reward"),
+                                          ("recovery", "danger")], strict=True):  # fmt: skip
+        if stage is None:  # the discriminator's loss curves
+            _, runs = rep.disc_curves(rep.sweep, msmar)
+        else:
+            _, runs = rep.curves(rep.sweep, msmar, stage, metric)
+        if np.isnan(runs).all():  # no episode ended in the tiny budget: no band to draw
+            assert not ax.collections
+            continue
+        assert len(ax.get_lines()) == 1 and len(ax.collections) == 1  # mean and its band
+        np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), np.nanmean(runs, 0))
     figs = reproduce_figures.write_all(rep)
     names = sorted(p.name for p in figs["files"])
     assert names == ["fig2_cylinders.png", "fig2_spheres_paper.png", "fig3_training.png",

@@ -23,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"TOML config (default {DEFAULT_CONFIG.name} of experiments/configs)",
     )
     parser.add_argument("--profile", default=None, help="a [profiles.NAME] table: quick, full")
-    parser.add_argument("--method", default=None, help="method (msmar)")
+    parser.add_argument("--method", default=None, help="msmar (default), msmar_spec, "
+                        "pursuit_only, negative_reward or primal_dual")  # fmt: skip
     parser.add_argument("--seeds", type=int_in(1), default=None, help="number of seeds")
     add_set_option(parser, "override any config key, e.g. recovery.ddpg.batch_size=64")
     parser.add_argument(
