@@ -1,7 +1,7 @@
 PY := .venv/bin/python
 VENV_STAMP := .venv/.installed
 
-.PHONY: install test lint bench bench-train demo reference clean
+.PHONY: install test test-slow lint bench bench-train demo reference clean
 
 $(VENV_STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -13,7 +13,11 @@ install: $(VENV_STAMP)
 
 # two workers (compiles are single-threaded); a group's tests share one worker's fixtures
 test: $(VENV_STAMP)
-	$(PY) -m pytest -n 2 --dist loadgroup tests
+	$(PY) -m pytest -n 2 --dist loadgroup -m "not slow" tests
+
+# the slow end-to-end tests (msmar reproduce on the tiny config: about 5 minutes)
+test-slow: $(VENV_STAMP)
+	$(PY) -m pytest -n 2 --dist loadgroup -m slow tests
 
 lint: $(VENV_STAMP)
 	$(PY) -m ruff check .

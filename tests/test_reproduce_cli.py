@@ -18,6 +18,10 @@ import pytest
 
 from msmar_jax.runs import engines, evaluate, reproduce
 
+# 4-6 minutes of compiles on 2 cores: outside `make test` (15-minute budget), run by
+# `make test-slow`
+pytestmark = pytest.mark.slow
+
 ENTRIES = ["msmar", "pursuit_only", "negative_reward", "primal_dual", "msmar_spec"]
 
 
@@ -134,7 +138,7 @@ def test_a_finished_reproduction_reruns_nothing_and_draws_its_figures(reproduced
     assert len(axes) == 5
     msmar = rep.by_name["msmar"]
     for ax, (stage, metric) in zip(axes, [("pursuit", "reward"), ("pursuit", "success"),
-                                          None, ("recovery", "reward"),
+                                          (None, None), ("recovery", "reward"),
                                           ("recovery", "danger")], strict=True):  # fmt: skip
         if stage is None:  # the discriminator's loss curves
             _, runs = rep.disc_curves(rep.sweep, msmar)

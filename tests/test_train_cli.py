@@ -295,7 +295,7 @@ def test_render_writes_a_png(finished, tmp_path):
         (["--set", "seeds"], "expected KEY=VALUE"),
         (["--set", "seeds=two"], "seeds='two' must be an integer"),
         (["--profile", "quik"], "did you mean 'quick'"),
-        (["--method", "primal_dual"], "method='primal_dual' must be one of 'msmar'"),
+        (["--method", "dqn"], "method='dqn' must be one of 'msmar'"),
         (["--seeds", "0"], "--seeds: 0 must be >= 1"),
     ],
 )

@@ -62,7 +62,7 @@ class PrimalDualSettings:
 
     def __post_init__(self):
         checks.in_range(self, "lambda_init", 0.0, 1e6)
-        checks.in_range(self, "lambda_lr", 0.0, 1e3)
+        checks.in_range(self, "lambda_lr", 0.0, checks.LR, lo_open=True)
         checks.in_range(self, "cost_limit", 0.0, 1e6)
         checks.in_range(self, "lambda_max", 0.0, 1e6)
         checks.in_range(self, "cost_gamma", 0.0, 1.0, hi_open=True)

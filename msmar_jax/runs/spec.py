@@ -101,15 +101,34 @@ class RunSpec:
 
 
 def init(stage, cfg, spec: RunSpec):
-    """The stage's runners [R] (one compiled call; placed on the runs mesh). One run after
-    another (`lax.map`), whatever the runs axis: the same values as vmap, and a vmapped
-    init of the LSTM/RNN encoders (flax `nn.scan`) never finishes on XLA:CPU (jax
-    0.10.2: it waits forever with every thread idle)."""
+    """The stage's runners [R] (one compiled call; placed on the runs mesh). A config with
+    an LSTM/RNN encoder initialises one run after another (`lax.map`): a vmapped init of
+    those encoders (flax `nn.scan`) never finishes on XLA:CPU (jax 0.10.2: it waits
+    forever with every thread idle); every other config keeps the vmapped init."""
     one = functools.partial(stage.init, cfg)
-    runners = jax.jit(lambda keys, hyper: jax.lax.map(lambda a: one(*a), (keys, hyper)))(
-        spec.keys(stage.stream), spec.hyper
-    )
+    if _recurrent(cfg):
+        fn = jax.jit(lambda keys, hyper: jax.lax.map(lambda a: one(*a), (keys, hyper)))
+    else:
+        fn = jax.jit(jax.vmap(one))
+    runners = fn(spec.keys(stage.stream), spec.hyper)
     return spec.place(runners)
+
+
+def _recurrent(cfg) -> bool:
+    """Whether any learner of the config has a recurrent obstacle encoder."""
+    found = []
+
+    def walk(obj):
+        if dataclasses.is_dataclass(obj):
+            for f in dataclasses.fields(obj):
+                v = getattr(obj, f.name)
+                if f.name == "encoder" and v in ("lstm", "rnn"):
+                    found.append(f.name)
+                elif dataclasses.is_dataclass(v):
+                    walk(v)
+
+    walk(cfg)
+    return bool(found)
 
 
 def chunk_fn(stage, cfg, learn: bool, axis: str, mesh: Mesh | None = None):
