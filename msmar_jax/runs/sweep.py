@@ -342,8 +342,11 @@ def run_unit(task: dict, progress: bool = False) -> dict:
     pad = _pad(len(seeds), devices)
     mesh = spec.runs_mesh(devices) if devices > 1 and len(seeds) >= devices else None
     cfgs, seeds = cfgs + [cfgs[-1]] * pad, seeds + [seeds[-1]] * pad
-    upto = None  # a training unit: only its stage's chain (methods may share it)
-    if task["kind"] == "train":
+    # a training unit shared by several methods carries the hyper values of its stage
+    # chain only; one of a single method all of them (the same compiled call as msmar
+    # train's, so a sweep and a run share XLA's compilation cache)
+    upto = None
+    if task["kind"] == "train" and len({c.method for c in cfgs}) > 1:
         upto = [s.name for s in method.stages].index(task["stage"])
     runs = spec.RunSpec.of_configs(method, cfgs, seeds, cfg.runs_axis, upto)
     runs = dataclasses.replace(runs, mesh=mesh, pad=pad)
