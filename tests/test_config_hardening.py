@@ -51,7 +51,7 @@ FLOAT_KEYS = [k for k, tp in SCHEMA.items() if tp is float]
 LR_KEYS = [k for k in FLOAT_KEYS if k.endswith("lr")]
 WORDS = sorted(
     {*envs.EVADERS, *envs.SCENARIOS, *encoders.ENCODER_KINDS, *discriminator.LOSSES,
-     *discriminator.TARGETS, *recovery.COSTS, *methods.NAMES, *pipeline.PURSUIT_DEMOS,
+     *discriminator.TARGETS, *recovery.COSTS, "msmar", *pipeline.PURSUIT_DEMOS,
      *pipeline.RECOVERY_DEMOS, config.NONE}
 )  # fmt: skip
 
