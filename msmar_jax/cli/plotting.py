@@ -541,7 +541,13 @@ def plot_episode(
     for ax in axes[:-1]:
         ax.tick_params(labelbottom=False)
     axes[-1].set_xlabel("time [s]")
+    return save_png(fig, path)
 
+
+def save_png(fig, path) -> pathlib.Path:
+    """Write fig as a PNG to path atomically (a temporary file beside it, then replace;
+    parents created); return the path."""
+    path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:

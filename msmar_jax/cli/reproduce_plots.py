@@ -9,16 +9,14 @@ runs [R, T] over x [T] (e.g. env steps per run); NaN marks a run without that po
 from __future__ import annotations
 
 import math
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 import scipy.stats
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from msmar_jax.cli.plotting import EpisodeTrace, ObstacleSet, _draw_3d, _outcome
+from msmar_jax.cli.plotting import EpisodeTrace, ObstacleSet, _draw_3d, _outcome, save_png
 
 __all__ = [
     "BAND_NOTE",
@@ -231,18 +229,5 @@ def trajectory_figure(
 
 
 def save(fig: Figure, path) -> pathlib.Path:
-    """Write fig as a PNG to path atomically (a temporary file beside it, then replace;
-    parents created); return the path."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format="png")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write fig as a PNG to path atomically (`plotting.save_png`); return the path."""
+    return save_png(fig, path)

@@ -223,6 +223,14 @@ def _act_alone(stage_name: str, cfg, params: dict, hyper: dict, obs, g):
     return action, jnp.zeros(obs.shape[:-1], bool)
 
 
+def stage_keys(table: str) -> tuple[str, ...]:
+    """The config keys a baseline stage's result depends on, with its own `table` (disc
+    and recovery: their budgets set the baseline's)."""
+    return ("train_scenario", "levels", "eval_evader", "disc", "recovery",
+            "recovery_warmup_chunks", "recovery_chunks_per_level", "baseline",
+            "baseline_hyper", table)  # fmt: skip
+
+
 def check_config(cfg) -> None:
     """The baseline learner must see the same obstacle slots as the env and have the
     pursuit actor's widths (the warm start)."""

@@ -184,38 +184,39 @@ class Reproduction:
                          "stage_wall_s": {k: round(v, 1) for k, v in stages.items()}}  # fmt: skip
         return out
 
-    def curves(self, s: sweep.Sweep, p: sweep.Point, stage: str, metric: str):
-        """(x [T] env steps per run, values [seeds, T]) of one stage's metrics rows for an
-        entry's seeds (`per_run` values of each chunk), or None where not trained here."""
+    def _seed_rows(self, s: sweep.Sweep, p: sweep.Point, stage: str):
+        """Per seed of an entry: (its index in the unit that trained `stage`, that unit's
+        rows of the stage with per-run values), or None where not trained here."""
         method = s.methods[p.index]
         i = [st.name for st in method.stages].index(stage)
         units = {r["id"]: (u, j) for u in self.unit_records() for j, r in enumerate(u["runs"])}
-        xs, ys = None, []
+        out = []
         for seed in range(self.seeds):
             got = units.get(sweep.identity(method, p.cfg, seed, i))
             if got is None:
                 return None
             u, j = got
-            rows = [r for r in u["rows"] if r.get("stage") == stage and "per_run" in r]
-            xs = np.asarray([r["env_steps"] for r in rows], np.float64)
-            ys.append([r["per_run"][metric][j] for r in rows])
-        return xs, np.asarray(ys, np.float64)
+            out.append((j, [r for r in u["rows"] if r.get("stage") == stage and "per_run" in r]))
+        return out
+
+    def curves(self, s: sweep.Sweep, p: sweep.Point, stage: str, metric: str):
+        """(x [T] env steps per run, values [seeds, T]) of one stage's metrics rows for an
+        entry's seeds (`per_run` values of each chunk), or None where not trained here."""
+        got = self._seed_rows(s, p, stage)
+        if got is None:
+            return None
+        xs = np.asarray([r["env_steps"] for r in got[0][1]], np.float64)
+        return xs, np.asarray([[r["per_run"][metric][j] for r in rows] for j, rows in got],
+                              np.float64)  # fmt: skip
 
     def disc_curves(self, s: sweep.Sweep, p: sweep.Point):
         """(fitting steps [T], loss [seeds, T]) of the discriminator of an entry's seeds."""
-        method = s.methods[p.index]
-        i = [st.name for st in method.stages].index("disc")
-        units = {r["id"]: (u, j) for u in self.unit_records() for j, r in enumerate(u["runs"])}
-        steps, ys = None, []
-        for seed in range(self.seeds):
-            got = units.get(sweep.identity(method, p.cfg, seed, i))
-            if got is None:
-                return None
-            u, j = got
-            row = next(r for r in u["rows"] if r.get("stage") == "disc" and "per_run" in r)
-            steps = np.asarray(row["per_run"]["loss_curve_steps"], np.float64)
-            ys.append(row["per_run"]["loss_curve"][j])
-        return steps, np.asarray(ys, np.float64)
+        got = self._seed_rows(s, p, "disc")
+        if got is None:
+            return None
+        steps = np.asarray(got[0][1][0]["per_run"]["loss_curve_steps"], np.float64)
+        return steps, np.asarray([rows[0]["per_run"]["loss_curve"][j] for j, rows in got],
+                                 np.float64)  # fmt: skip
 
     def params(self, s: sweep.Sweep, p: sweep.Point, seed: int) -> dict:
         """One trained run's params {stage: result} (from the store)."""

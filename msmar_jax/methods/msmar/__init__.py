@@ -17,6 +17,17 @@ def _pursuit_evaders(cfg) -> tuple[str, ...]:
     return cfg.eval_pursuit_evaders
 
 
+# the stage-1 policy in `pursuit` beside the scripted lead pursuit (also pursuit_only's)
+PURSUIT_PROBE = Probe(
+    key="pursuit_scenario",
+    policy="pursuit",
+    scenario="pursuit",
+    evaders=_pursuit_evaders,
+    reference=reference.lead_pursuit,
+    label="pursuit_policy",
+    reference_label="lead_pursuit_reference",
+)
+
 METHOD = Method(
     name="msmar",
     config=PipelineConfig,
@@ -30,17 +41,7 @@ METHOD = Method(
     policy_hyper=switch.policy_hyper,
     paired=("combined", "pursuit"),
     threshold=("combined", "switch", "epsilon"),
-    probes=(
-        Probe(
-            key="pursuit_scenario",
-            policy="pursuit",
-            scenario="pursuit",
-            evaders=_pursuit_evaders,
-            reference=reference.lead_pursuit,
-            label="pursuit_policy",
-            reference_label="lead_pursuit_reference",
-        ),
-    ),  # fmt: skip
+    probes=(PURSUIT_PROBE,),
     migrate=migrate,
     policy_traced=("switch.epsilon",),
 )

@@ -44,19 +44,7 @@ STAGE = from_pursuit.FromPursuitStage(
     stream=4,
     objective=from_pursuit.Objective(transition=transition),
     hyper_of=NegativeRewardHyper.of,
-    keys=(
-        "train_scenario",
-        "levels",
-        "eval_evader",
-        "disc",
-        "recovery",
-        "recovery_warmup_chunks",
-        "recovery_chunks_per_level",
-        "baseline",
-        "baseline_hyper",
-        "negative_reward",
-    ),  # fmt: skip
-    # disc, recovery: their budgets set this stage's
+    keys=from_pursuit.stage_keys(NAME),
     traced=("baseline_hyper", "negative_reward.kappa"),
 )
 

@@ -72,19 +72,7 @@ STAGE = from_pursuit.FromPursuitStage(
         report=_report,
     ),  # fmt: skip
     hyper_of=hyper_of,
-    keys=(
-        "train_scenario",
-        "levels",
-        "eval_evader",
-        "disc",
-        "recovery",
-        "recovery_warmup_chunks",
-        "recovery_chunks_per_level",
-        "baseline",
-        "baseline_hyper",
-        "primal_dual",
-    ),  # fmt: skip
-    # disc, recovery: their budgets set this stage's
+    keys=from_pursuit.stage_keys(NAME),
     traced=(
         "baseline_hyper",
         "primal_dual.lambda_lr",
