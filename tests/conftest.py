@@ -1,8 +1,27 @@
+import atexit
 import json
 import os
 import pathlib
+import shutil
+import tempfile
 
 import pytest
+
+# One XLA compilation cache for the whole test session: the xdist controller makes it
+# before it starts its workers (they inherit the environment), every worker and every
+# subprocess of a test (msmar train/sweep/reproduce, Ray's workers) reads and writes it,
+# so a graph compiled by one of them is not compiled again by another. A cached
+# executable is the compiled program itself: numbers are unchanged. A new folder per
+# session (CI starts from nothing, and so does every local run).
+if "MSMAR_TEST_XLA_CACHE" not in os.environ:
+    os.environ["MSMAR_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="msmar-test-xla-")
+    atexit.register(shutil.rmtree, os.environ["MSMAR_TEST_XLA_CACHE"], True)
+XLA_CACHE = {
+    "JAX_COMPILATION_CACHE_DIR": os.environ["MSMAR_TEST_XLA_CACHE"],
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+}
+os.environ.update(XLA_CACHE)
 
 GOLDEN = pathlib.Path(__file__).resolve().parents[2] / "shared" / "golden" / "cases.json"
 
@@ -17,18 +36,14 @@ def golden():
 
 @pytest.fixture(scope="session")
 def work(tmp_path_factory):
-    """A folder with tiny.toml (test_train_cli.TINY) and a shared XLA compilation cache
-    for the subprocesses of every module."""
+    """A folder with tiny.toml (test_train_cli.TINY) and the environment of the
+    subprocesses (the session's XLA compilation cache, `XLA_CACHE`)."""
     from test_train_cli import TINY
 
     root = tmp_path_factory.mktemp("train_cli")
     (root / "tiny.toml").write_text(TINY)
     env = dict(os.environ)
-    env.update(
-        JAX_COMPILATION_CACHE_DIR=str(root / "xla_cache"),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-    )
+    env.update(XLA_CACHE)
     return root, env
 
 

@@ -262,6 +262,7 @@ def _train(cfg, codec: bool, monkeypatch):
     return runner, rows
 
 
+@pytest.mark.slow  # about 60 s; make test-slow (the codec's round trip stays in make test)
 def test_recovery_stage_trains_bitwise_as_with_a_plain_replay(monkeypatch):
     packed, rows = _train(CFG, True, monkeypatch)
     plain, plain_rows = _train(CFG, False, monkeypatch)

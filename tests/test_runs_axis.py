@@ -13,6 +13,7 @@ import tomllib
 
 import jax
 import numpy as np
+import pytest
 from test_train_cli import TINY
 
 from msmar_jax import methods
@@ -54,6 +55,7 @@ def _train(cfgs: list, seeds: list[int]) -> dict:
     return jax.device_get(out)
 
 
+@pytest.mark.slow  # about 240 s of compiles (6 stage chunks at 2 widths); make test-slow
 def test_a_run_alone_equals_the_run_in_a_group_of_8_with_other_hyper_values():
     base = _cfg()
     group = [base] + [_cfg(*sets) for sets in OTHERS]

@@ -107,3 +107,51 @@ def test_success_time_summary_none_succeed_and_errors():
         success_time_summary([[1.0, 2.0]], [[True]])
     with pytest.raises(ValueError, match="seeds"):
         success_time_summary([[1.0]], [[True], [True]])
+
+
+def test_paired_ci_of_rates_is_cut_to_the_possible_range():
+    """Two seeds, differences 0.9 and 0.1: t(1) gives 0.5 +- 12.706 * 0.4 = [-4.58, 5.58];
+    a difference of rates lies in [-1, 1], so the interval is cut there and says so. The
+    same numbers as non-rates keep the whole t interval."""
+    from msmar_jax.core.stats import paired_ci
+
+    cut = paired_ci([1.0, 0.5], [0.1, 0.4], rates=True)
+    whole = paired_ci([1.0, 0.5], [0.1, 0.4])
+    half = scipy.stats.t.ppf(0.975, 1) * 0.4
+    np.testing.assert_allclose(whole["ci95"], [0.5 - half, 0.5 + half], rtol=1e-12)
+    assert cut["ci95"] == [-1.0, 1.0] and cut["mean"] == pytest.approx(0.5)
+    assert cut["interval"] == "paired Student t over 2 seeds, cut to [-1, 1]"
+    narrow = paired_ci([0.50, 0.52, 0.51], [0.50, 0.50, 0.50], rates=True)  # inside: unchanged
+    assert narrow["interval"] == "paired Student t over 3 seeds" and -1 < narrow["ci95"][0]
+
+
+def test_evaluate_summary_keeps_rates_in_the_unit_interval():
+    """`msmar train/evaluate`'s table with 2 seeds x 128 episodes (the quick profile): the
+    episode rates get the Wilson interval of the 256 pooled episodes (by hand: 95 of 256
+    successes -> centre (p + z^2/2n)/(1 + z^2/n), half z sqrt(p(1-p)/n + z^2/4n^2)/(1 +
+    z^2/n)), the step fractions the bootstrap over seeds (inside [min, max] of the
+    seeds), the success time a t interval; `interval` names each."""
+    from msmar_jax.runs import evaluate
+
+    seeds = [
+        {"success_rate": 48 / 128, "safe_rate": 0.99, "zero_danger_rate": 1.0,
+         "success_time_s": 20.0, "crash_rate": 0.0, "reach_avoid_rate": 0.0,
+         "recovery_fraction": 0.9},
+        {"success_rate": 47 / 128, "safe_rate": 0.5, "zero_danger_rate": 0.98,
+         "success_time_s": float("nan"), "crash_rate": 0.01, "reach_avoid_rate": 0.0,
+         "recovery_fraction": 0.1},
+    ]  # fmt: skip
+    out = evaluate.summarise(seeds, episodes=128)
+    n, p, z = 256, 95 / 256, scipy.stats.norm.ppf(0.975)
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    np.testing.assert_allclose(out["success_rate"]["ci95"], [centre - half, centre + half])
+    assert out["success_rate"]["interval"] == "Wilson over 256 pooled episodes (2 seeds)"
+    lo, hi = out["recovery_fraction"]["ci95"]
+    assert 0.1 <= lo <= 0.5 <= hi <= 0.9  # a t interval would be [-4.58, 5.58]
+    assert out["recovery_fraction"]["interval"] == "percentile bootstrap over 2 seeds"
+    assert out["zero_danger_rate"]["ci95"][1] <= 1.0
+    assert out["success_time_s"]["ci95"] == [20.0, 20.0]
+    assert out["success_time_s"]["seeds_without_success"] == 1
+    table = evaluate.format_table([evaluate.method_record("msmar", seeds, 128)])
+    assert "Wilson over 256 pooled episodes (2 seeds): success_rate, zero_danger_rate" in table

@@ -99,6 +99,7 @@ def _wait_for(proc, what, deadline=600):
         time.sleep(0.05)
 
 
+@pytest.mark.slow  # about 160 s; make test-slow (the Ray test below resumes a killed unit too)
 def test_kill_9_then_resume_gives_the_same_table_and_damage_is_named(work, swept, tmp_path):
     out = work[0] / "sweep_killed"
     proc = _sweep(work, out, "--quiet")
@@ -127,6 +128,7 @@ def test_kill_9_then_resume_gives_the_same_table_and_damage_is_named(work, swept
     assert _table(out) == _table(swept)
 
 
+@pytest.mark.slow  # about 290 s of 2-device compiles; make test-slow
 def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept):
     """XLA_FLAGS gives 2 host devices; --max-memory lets only 2 recovery runs in a unit,
     so the bc-off group of 4 runs (2 points x 2 seeds) is cut in 2 slices of 2, each

@@ -283,6 +283,14 @@ def test_render_writes_a_png(finished, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     info = json.loads(stdout)
     assert info["episode"] == 1 and info["seed"] == 1 and info["steps"] >= 1
+    # the discriminator's trade-off and calibration picture, beside it
+    assert info["discriminator_file"] == str(tmp_path / "disc.png")
+    assert (tmp_path / "disc.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((finished / "evaluation.json").read_text())["discriminator"]
+    t = summary["trade_off"]
+    assert len(t["epsilon"]) == len(t["false_alarm"]) and len(t["false_alarm"][0]) == 2
+    assert all(0.0 <= f <= 1.0 for row in t["false_alarm"] for f in row)
+    assert sum(summary["calibration"]["rows"]) > 0
 
 
 @pytest.mark.parametrize(
@@ -359,6 +367,7 @@ def test_from_reuses_stages_1_and_2_of_another_run(work, finished, tmp_path):
     assert code == 2 and "pursuit_chunks" in err and "--from needs them equal" in err
 
 
+@pytest.mark.slow  # about 90 s; make test-slow (test_from_reuses_stages_1_and_2 stays in make test)
 def test_from_with_another_discriminator_reuses_stage_1_only(work, finished, tmp_path):
     """Another discriminator learning rate (a stage-2 key; traced, so the donor's
     compiled chunks are reused from the cache): stage 1 copied, stages 2-3 trained anew.
@@ -603,16 +612,51 @@ def test_truncated_checkpoints_give_one_line_without_asyncio_noise(work, finishe
 FIXTURES = pathlib.Path(__file__).parent / "fixtures"
 
 
+INTERVAL_KEYS = ("ci95", "interval")  # derived from the per-seed values, kept out of records
+ADDED = ("trade_off", "calibration")  # the discriminator's held-out report (issue 12)
+
+
+def _without_intervals(tree):
+    if isinstance(tree, dict):
+        return {k: _without_intervals(v) for k, v in tree.items() if k not in INTERVAL_KEYS}
+    if isinstance(tree, list):
+        return [_without_intervals(v) for v in tree]
+    return tree
+
+
+def _assert_close(now, want, where="", rtol=1e-3, atol=1e-6, added=()):
+    """Same structure, same non-floats, floats within rtol/atol (None for None); dict
+    keys named in `added` may be in `now` only (fields added since `want`)."""
+    if isinstance(want, dict):
+        assert isinstance(now, dict), where
+        assert sorted(k for k in now if k not in added or k in want) == sorted(want), where
+        for k in want:
+            _assert_close(now[k], want[k], f"{where}.{k}", rtol, atol, added)
+    elif isinstance(want, list):
+        assert isinstance(now, list) and len(now) == len(want), where
+        for i, (x, y) in enumerate(zip(now, want, strict=True)):
+            _assert_close(x, y, f"{where}[{i}]", rtol, atol, added)
+    elif isinstance(want, float) and not isinstance(now, bool):
+        assert isinstance(now, float | int), where
+        assert abs(now - want) <= atol + rtol * abs(want), f"{where}: {now} vs {want}"
+    else:
+        assert now == want, f"{where}: {now!r} vs {want!r}"
+
+
 def test_the_restructure_kept_the_numbers(finished):
     """Issue 9's proof that the move into core/methods/runs changed no behaviour: the
     tiny run recorded by the code before the move (tests/fixtures/tiny_before.json,
     commit 8fff51f, `python tests/fixtures/record.py RUN_DIR`) has the same metrics rows
-    (all 10, timing fields aside), the same evaluation.json and the same bytes of the
-    pursuit and recovery params as this run. The discriminator's params differ in the
-    last bit only (its compiled call changed: traced lr, env params and runner as
-    arguments; XLA's CPU code for the same ops depends on the surrounding graph), which
-    here changes no row. tiny_after.json is this run's record: any later change of
-    numbers shows up against it."""
+    (all 10, timing fields aside) and the same evaluation.json (each seed's aggregates
+    and their means; the intervals are derived from them and changed by design in issue
+    12: rates keep theirs in [0, 1]; the discriminator's summary gained its trade-off and
+    calibration) as this run. On the machine that recorded it they
+    were equal bitwise, with the same bytes of the pursuit and recovery params; XLA's CPU
+    code depends on the CPU it runs on (CI's machine differed from the recording one in
+    the last float32 bits, growing to ~1e-4 relative over the tiny run's updates), so
+    floats are compared to 1e-3 relative: a change of behaviour (a wrong target, a
+    different key) moves these numbers by far more. tiny_after.json is this code's
+    record: any later change of numbers shows up against it."""
     import sys
 
     sys.path.insert(0, str(FIXTURES))
@@ -621,12 +665,17 @@ def test_the_restructure_kept_the_numbers(finished):
     now = record(finished)
     before = json.loads((FIXTURES / "tiny_before.json").read_text())
     after = json.loads((FIXTURES / "tiny_after.json").read_text())
-    assert now["rows"] == before["rows"] and len(now["rows"]) == 10
-    assert now["evaluation"] == before["evaluation"]
-    for stage in ("pursuit", "recovery"):
-        assert now["params_sha256"][stage] == before["params_sha256"][stage], stage
-    assert now["params_sha256"]["disc"] != before["params_sha256"]["disc"]  # the known bit
-    assert now == after
+    assert len(now["rows"]) == 10
+    _assert_close(now["rows"], before["rows"], "rows")
+    _assert_close(_without_intervals(now["evaluation"]), _without_intervals(before["evaluation"]),
+                  "evaluation", added=ADDED)  # fmt: skip
+    _assert_close(now["rows"], after["rows"], "rows")
+    _assert_close(now["evaluation"], after["evaluation"], "evaluation")
+    # the rates' intervals stay in [0, 1] (issue 12), recovery_fraction's among them
+    for m in now["evaluation"]["methods"]:
+        for name, v in m["metrics"].items():
+            if name != "success_time_s":
+                assert 0.0 <= v["ci95"][0] <= v["mean"] <= v["ci95"][1] <= 1.0, name
 
 
 def test_thresholds_are_traced_one_compiled_call_for_all(finished, monkeypatch):

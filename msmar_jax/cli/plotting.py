@@ -569,3 +569,45 @@ def _draw_surfaces(ax, meshes, km: float, *, color, alpha: float, shade: bool, z
             x * km, y * km, z * km, color=color, alpha=alpha, linewidth=0, shade=shade,
             antialiased=False, zorder=zorder,
         )  # fmt: skip
+
+
+def plot_discriminator(summary: dict, path, title: str = "") -> pathlib.Path:
+    """The discriminator's held-out report (evaluation.json "discriminator"): left, the
+    switch's trade-off over thresholds, missed danger vs false alarm, one line per run
+    and the run's configured epsilon marked; right, calibration: the mean true n-step
+    window maximum y_n per bin of predicted max_k D_k (the diagonal is calibrated), and
+    the fraction of rows with danger within n steps on a second axis."""
+    t, c = summary["trade_off"], summary["calibration"]
+    missed, alarms = np.asarray(t["missed_danger"]), np.asarray(t["false_alarm"])  # [T, R]
+    eps = np.asarray(t["epsilon"])
+    configured = np.broadcast_to(np.asarray(summary["epsilon"], float), missed.shape[1:])
+    fig = Figure(figsize=(11, 4.6))
+    FigureCanvasAgg(fig)
+    ax, cal = fig.subplots(1, 2)
+    for r in range(missed.shape[1]):
+        (line,) = ax.plot(alarms[:, r], missed[:, r], lw=1.2, label=f"run {r}")
+        at = int(np.argmin(np.abs(eps - configured[r])))
+        ax.plot(alarms[at, r], missed[at, r], "o", color=line.get_color())
+    ax.axvline(0.1, color="0.6", ls=":", lw=1)
+    ax.axhline(0.1, color="0.6", ls=":", lw=1)
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="false alarm  P(switch | no danger within n)",
+           ylabel="missed danger  P(no switch | danger within n)",
+           title=f"switch trade-off, epsilon {eps[0]:g}..{eps[-1]:g} (dot: the run's)")  # fmt: skip
+    if missed.shape[1] <= 10:
+        ax.legend(fontsize=8)
+    pred, obs = np.asarray(c["predicted"]), np.asarray(c["observed"])
+    lo, hi = float(min(pred.min(), obs.min())), float(max(pred.max(), obs.max()))
+    cal.plot([lo, hi], [lo, hi], color="0.6", ls="--", lw=1, label="calibrated")
+    cal.plot(pred, obs, "o-", color="C0", label="mean true y_n per bin")
+    cal.set(xlabel="predicted max_k D_k (bins at quantiles, pooled runs)",
+            ylabel="true n-step window maximum y_n",
+            title="calibration on held-out rows")  # fmt: skip
+    frac = cal.twinx()
+    frac.plot(pred, c["danger_fraction"], "s:", color="C3", label="danger within n")
+    frac.set(ylim=(0, 1), ylabel="fraction with danger within n steps")
+    frac.yaxis.label.set_color("C3")
+    cal.legend(loc="upper left", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_png(fig, path)

@@ -1,7 +1,10 @@
 """`msmar render RUN_DIR [--episode K] [--seed S] [--scenario S] [--evader E] [--out F]`:
 the 3D trajectory of one held-out evaluation episode of a trained run's combined (MSMAR)
 policy, orange where the recovery policy acted, with range, g and the discriminator's
-risk over time beneath it. Episode K is episode K of `msmar evaluate`'s test keys."""
+risk over time beneath it. Episode K is episode K of `msmar evaluate`'s test keys. A run
+with a discriminator also gets `disc.png` beside the picture: the switch's missed danger
+vs false alarm over epsilon and the calibration of its n-step prediction, on the
+discriminator stage's held-out rollouts (evaluation.json "discriminator")."""
 
 from __future__ import annotations
 
@@ -40,6 +43,23 @@ def pick_episode(ep) -> int:
     if (rec > 0).any():
         return int(np.argmax(rec))
     return int(np.argmax(ep.success)) if np.asarray(ep.success).any() else 0
+
+
+def render_discriminator(run_dir: pathlib.Path, out: pathlib.Path) -> pathlib.Path | None:
+    """disc.png from evaluation.json's discriminator report, where the run has one."""
+    from msmar_jax.cli import plotting
+
+    path = run_dir / "evaluation.json"
+    summary = json.loads(path.read_text()).get("discriminator") if path.exists() else None
+    if not summary or "trade_off" not in summary:
+        return None
+    best = summary["trade_off"]["missed_at_false_alarm_0.1"]
+    title = (f"{run_dir.name}: missed danger at false alarm <= 10%: "
+             + ", ".join(f"{b:.3f}" for b in best) + " (per run)")  # fmt: skip
+    try:
+        return plotting.plot_discriminator(summary, out, title)
+    except OSError as exc:
+        raise ValueError(f"{out}: cannot write ({exc.strerror or exc})") from None
 
 
 def run(args) -> int:
@@ -107,10 +127,12 @@ def run(args) -> int:
         plotting.plot_episode(picture, out, **plotting.env_limits(env.params))
     except OSError as exc:
         raise ValueError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
+    disc = render_discriminator(args.run_dir, out.with_name("disc.png"))
     print(
         json.dumps(
             {
                 "file": str(out),
+                **({"discriminator_file": str(disc)} if disc else {}),
                 "seed": args.seed,
                 "episode": episode,
                 "outcome": outcome,

@@ -1,7 +1,11 @@
 """Across-seed statistics for evaluation tables (DESIGN §3.7); host-side NumPy/SciPy.
 
-Every interval is a two-sided Student-t confidence interval over training seeds
-(one value per seed): mean +- t_{(1+level)/2, S-1} * sd / sqrt(S), sd with ddof=1.
+`mean_ci`, `paired_difference` and `success_time_summary` give two-sided Student-t
+confidence intervals over training seeds (one value per seed): mean +-
+t_{(1+level)/2, S-1} * sd / sqrt(S), sd with ddof=1. Rates use `rate_ci` instead (an
+interval inside [0, 1]: a percentile bootstrap over seeds from BOOTSTRAP_MIN_SEEDS
+seeds on, else Wilson over the pooled episodes), and paired differences `paired_ci`
+(bootstrap over the seeds' differences, or t below BOOTSTRAP_MIN_SEEDS).
 
 Non-finite values, explicitly:
 - NaN: `nan_policy="raise"` (default) raises ValueError; `"omit"` drops NaNs
@@ -23,6 +27,11 @@ import scipy.stats
 
 __all__ = [
     "MeanCI",
+    "RateCI",
+    "bootstrap_ci",
+    "paired_ci",
+    "rate_ci",
+    "wilson_ci",
     "SuccessTimeSummary",
     "mean_ci",
     "paired_difference",
@@ -215,3 +224,40 @@ def rate_ci(per_seed, episodes: int | None = None, level: float = 0.95) -> RateC
     n = episodes * x.size
     lo, hi = wilson_ci(float(np.round(x * episodes).sum()), n, level)
     return RateCI(mean, lo, hi, f"Wilson over {n} pooled episodes ({x.size} seeds)")
+
+
+# ------------------------------------------------------------------ paired differences
+
+
+def paired_ci(a, b, level: float = 0.95, *, rates: bool = False) -> dict:
+    """Mean per-seed difference a - b (seed-aligned [S]) with a 95% interval: {"mean",
+    "ci95": [lo, hi], "interval"}. Seeds where either value is non-finite are dropped
+    (and counted in "interval"); the interval is the percentile bootstrap over the
+    differences from `BOOTSTRAP_MIN_SEEDS` seeds on, else Student t on them.
+
+    `rates`: a and b are rates in [0, 1], so the difference lies in [-1, 1]; a t
+    interval reaching past that (few seeds) is cut to [-1, 1], which only removes
+    impossible values (coverage is unchanged), and "interval" says so."""
+    _check_level(level)
+    a_arr, b_arr = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a_arr.ndim != 1 or a_arr.shape != b_arr.shape:
+        raise ValueError(f"paired values need equal 1-D shapes, got {a_arr.shape}, {b_arr.shape}")
+    keep = np.isfinite(a_arr) & np.isfinite(b_arr)
+    n, dropped = int(keep.sum()), int((~keep).sum())
+    if n == 0:
+        raise ValueError(f"no seed of {a_arr.size} has finite values on both sides")
+    diff = a_arr[keep] - b_arr[keep]
+    seeds = f"{n} seed" + ("s" if n != 1 else "")
+    if n >= BOOTSTRAP_MIN_SEEDS:
+        lo, hi = bootstrap_ci(diff, level)
+        how = f"paired percentile bootstrap over {seeds}"
+    else:
+        ci = paired_difference(a_arr[keep], b_arr[keep], level)
+        lo, hi = ci.lo, ci.hi
+        how = f"paired Student t over {seeds}"
+        if rates and (lo < -1.0 or hi > 1.0):
+            lo, hi = max(lo, -1.0), min(hi, 1.0)
+            how += ", cut to [-1, 1]"
+    if dropped:
+        how += f" ({dropped} of {a_arr.size} seeds dropped: non-finite)"
+    return {"mean": float(diff.mean()), "ci95": [float(lo), float(hi)], "interval": how}

@@ -1,8 +1,8 @@
 """Evaluation (DESIGN.md §3.7): a method's policies on held-out keys shared by every
-method, per-episode quantities, per-run aggregates, and means with 95% Student-t CIs
-over seeds (and paired differences between methods). The switch threshold and every
-other policy value are traced hyper values [R], so one compiled call evaluates many
-thresholds (`evaluate_thresholds`)."""
+method, per-episode quantities, per-run aggregates, and means over seeds with 95%
+intervals (rates inside [0, 1], see `summarise`) and paired differences between
+methods. The switch threshold and every other policy value are traced hyper values
+[R], so one compiled call evaluates many thresholds (`evaluate_thresholds`)."""
 
 from __future__ import annotations
 
@@ -114,42 +114,53 @@ def seed_aggregates(ep: Episodes, dt: float) -> dict[str, float]:
     }
 
 
-def summarise(per_seed: list[dict[str, float]]) -> dict[str, dict]:
-    """Mean and 95% t CI over seeds of each metric; success time as stats says (seeds
-    without a success left out and counted; inf when none succeed)."""
+# rates that count episodes (a Wilson interval of the pooled episodes applies below
+# stats.BOOTSTRAP_MIN_SEEDS seeds); safe_rate and recovery_fraction count steps
+EPISODE_RATES = ("success_rate", "zero_danger_rate", "crash_rate", "reach_avoid_rate")
+
+
+def summarise(per_seed: list[dict[str, float]], episodes: int | None = None) -> dict[str, dict]:
+    """{metric: {mean, ci95, interval}} over the seeds' aggregates. Rates keep their
+    interval inside [0, 1] (`stats.rate_ci`: a percentile bootstrap over seeds from
+    stats.BOOTSTRAP_MIN_SEEDS seeds on; below, the Wilson interval of the pooled
+    `episodes` per seed for the episode rates, the bootstrap for the step fractions).
+    The success time (seconds) is a Student t over the seeds with a success (those
+    without are left out and counted; inf when none succeeds)."""
     out = {}
     for name in METRICS:
         values = np.asarray([s[name] for s in per_seed], np.float64)
         if name == "success_time_s":
             finite = values[np.isfinite(values)]
             if finite.size == 0:
-                out[name] = {"mean": float("inf"), "ci95": [float("inf"), float("inf")]}
+                out[name] = {"mean": float("inf"), "ci95": [float("inf"), float("inf")],
+                             "interval": "no seed with a success"}  # fmt: skip
             else:
                 ci = stats.mean_ci(finite)
-                out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi]}
+                how = f"Student t over {finite.size} seeds with a success"
+                out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi], "interval": how}
             out[name]["seeds_without_success"] = int(values.size - finite.size)
             continue
-        ci = stats.mean_ci(values)
-        out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi]}
+        ci = stats.rate_ci(values, episodes if name in EPISODE_RATES else None)
+        out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi], "interval": ci.method}
     return out
 
 
 def paired(per_seed_a: list[dict], per_seed_b: list[dict]) -> dict[str, dict]:
-    """Paired differences a - b (by seed) with 95% t CIs, for each metric except time."""
-    out = {}
-    for name in METRICS:
-        if name == "success_time_s":
-            continue
-        d = stats.paired_difference([s[name] for s in per_seed_a], [s[name] for s in per_seed_b])
-        out[name] = {"mean": d.mean, "ci95": [d.lo, d.hi]}
-    return out
+    """Paired differences a - b (by seed) of each metric except time, with 95% intervals
+    (`stats.paired_ci`: a bootstrap over the seeds' differences, or t below
+    stats.BOOTSTRAP_MIN_SEEDS seeds, cut to [-1, 1])."""
+    return {
+        name: stats.paired_ci([s[name] for s in per_seed_a], [s[name] for s in per_seed_b],
+                              rates=True)
+        for name in METRICS if name != "success_time_s"
+    }  # fmt: skip
 
 
 def method_record(method: str, per_seed: list[dict], episodes: int) -> dict:
     """One method's evaluation: the DESIGN.md §4 object (method, seeds, episodes, metrics
     as mean and ci95) plus each seed's aggregates under per_seed."""
     return {"method": method, "seeds": len(per_seed), "episodes": episodes,
-            "metrics": summarise(per_seed), "per_seed": per_seed}  # fmt: skip
+            "metrics": summarise(per_seed, episodes), "per_seed": per_seed}  # fmt: skip
 
 
 def schema_record(record: dict) -> dict:
@@ -185,8 +196,26 @@ def format_table(records: list[dict], paired_diff: dict | None = None) -> str:
         lines.append(line)
     r0 = records[0]
     lines.append(f"({r0['seeds']} seeds x {r0['episodes']} held-out episodes; mean over seeds "
-                 "with a 95% Student-t interval)")  # fmt: skip
+                 "[95% interval])")  # fmt: skip
+    lines.extend(f"  {how}" for how in interval_notes(records, paired_diff))
     return "\n".join(lines)
+
+
+def interval_notes(records: list[dict], paired_diff: dict | None = None) -> list[str]:
+    """Which interval each metric of a table carries, one line per kind of interval."""
+    kinds: dict[str, list[str]] = {}
+    for name in METRICS:
+        how = records[0]["metrics"][name].get("interval")
+        if how is not None:
+            kinds.setdefault(how, []).append(name)
+    notes = [f"{how}: {', '.join(names)}" for how, names in kinds.items()]
+    if paired_diff is not None:
+        paired_kinds: dict[str, list[str]] = {}
+        for name, m in paired_diff.items():
+            paired_kinds.setdefault(m.get("interval", "?"), []).append(name)
+        notes += [f"paired difference, {how}: {', '.join(names)}"
+                  for how, names in paired_kinds.items()]  # fmt: skip
+    return notes
 
 
 def trace_episode(env: envs.PursuitEnv, params: envs.EnvParams, act, key: jax.Array,
@@ -337,7 +366,7 @@ def evaluate_run(method, cfg, params: dict, runs) -> dict:
         for evader in spec.evaders(cfg):
             learned, ref = probe(method, cfg, params, runs.hyper, spec, evader)
             entry[evader] = {
-                spec.label: summarise(learned),
+                spec.label: summarise(learned, cfg.eval_episodes),
                 "per_seed_success": [s["success_rate"] for s in learned],
                 spec.reference_label: ref,
             }

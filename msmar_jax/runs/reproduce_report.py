@@ -119,31 +119,7 @@ def probability_of_improvement_ci(
 # ------------------------------------------------------------------ paired differences
 
 
-def paired_ci(a, b, level: float = 0.95) -> dict:
-    """Mean per-seed difference a - b (seed-aligned [S]) with a 95% interval: {"mean",
-    "ci95": [lo, hi], "interval"}. Seeds where either value is non-finite are dropped
-    (and counted in "interval"); the interval is the percentile bootstrap over the
-    differences from `stats.BOOTSTRAP_MIN_SEEDS` seeds on, else Student t on them."""
-    _check_level(level)
-    a_arr, b_arr = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if a_arr.ndim != 1 or a_arr.shape != b_arr.shape:
-        raise ValueError(f"paired values need equal 1-D shapes, got {a_arr.shape}, {b_arr.shape}")
-    keep = np.isfinite(a_arr) & np.isfinite(b_arr)
-    n, dropped = int(keep.sum()), int((~keep).sum())
-    if n == 0:
-        raise ValueError(f"no seed of {a_arr.size} has finite values on both sides")
-    diff = a_arr[keep] - b_arr[keep]
-    seeds = f"{n} seed" + ("s" if n != 1 else "")
-    if n >= stats.BOOTSTRAP_MIN_SEEDS:
-        lo, hi = stats.bootstrap_ci(diff, level)
-        how = f"paired percentile bootstrap over {seeds}"
-    else:
-        ci = stats.paired_difference(a_arr[keep], b_arr[keep], level)
-        lo, hi = ci.lo, ci.hi
-        how = f"paired Student t over {seeds}"
-    if dropped:
-        how += f" ({dropped} of {a_arr.size} seeds dropped: non-finite)"
-    return {"mean": float(diff.mean()), "ci95": [float(lo), float(hi)], "interval": how}
+paired_ci = stats.paired_ci  # (it moved to stats: evaluate's tables use it too)
 
 
 # ------------------------------------------------------------------------- the table
@@ -187,7 +163,7 @@ def _paired(row: list[dict], ref: list[dict]) -> dict:
         a, b = _values(row, m), _values(ref, m)
         if m == "success_time_s" and int((np.isfinite(a) & np.isfinite(b)).sum()) < 2:
             continue
-        out[m] = paired_ci(a, b)
+        out[m] = paired_ci(a, b, rates=m != "success_time_s")
     return out
 
 

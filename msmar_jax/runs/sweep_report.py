@@ -15,34 +15,15 @@ import math
 
 import numpy as np
 
-from msmar_jax.core import stats
 from msmar_jax.runs import evaluate, run_io
 
-EPISODE_RATES = ("success_rate", "zero_danger_rate", "crash_rate", "reach_avoid_rate")
+EPISODE_RATES = evaluate.EPISODE_RATES
 LOWER_IS_BETTER = ("crash_rate", "success_time_s")
 
 
 def summarise(per_seed: list[dict], episodes: int) -> dict:
-    """{metric: {mean, ci95, interval}} over the seeds' aggregates."""
-    out = {}
-    for name in evaluate.METRICS:
-        values = np.asarray([s[name] for s in per_seed], np.float64)
-        if name == "success_time_s":
-            finite = values[np.isfinite(values)]
-            if finite.size == 0:
-                out[name] = {"mean": math.inf, "ci95": [math.inf, math.inf],
-                             "interval": "no seed with a success"}  # fmt: skip
-            else:
-                ci = stats.mean_ci(finite)
-                out[name] = {
-                    "mean": ci.mean,
-                    "ci95": [ci.lo, ci.hi],
-                    "interval": f"Student t over {finite.size} seeds with a success",
-                }
-            continue
-        ci = stats.rate_ci(values, episodes if name in EPISODE_RATES else None)
-        out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi], "interval": ci.method}
-    return out
+    """{metric: {mean, ci95, interval}} over the seeds' aggregates (`evaluate.summarise`)."""
+    return evaluate.summarise(per_seed, episodes)
 
 
 def score(mean: float, metric: str) -> float:
