@@ -108,6 +108,7 @@ def test_brax_ppo_trains_on_msmar_pursuit(env):
     )
 
 
+@pytest.mark.slow  # about 30 s; make test-slow (brax PPO stays in make test)
 def test_brax_sac_trains_on_msmar_pursuit(env):
     networks = functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(16,))
     _train_and_check(

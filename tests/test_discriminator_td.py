@@ -63,6 +63,7 @@ def test_td_needs_mse_and_a_single_head_model():
     assert CFG.model().apply(out, jnp.zeros((2, 4))).shape == (2, 1)
 
 
+@pytest.mark.slow  # about 50 s (the td target is an option, not the default); make test-slow
 def test_pipeline_trains_a_td_discriminator_on_policy_rollouts():
     from msmar_jax import methods
     from msmar_jax.core import ddpg
@@ -87,7 +88,8 @@ def test_pipeline_trains_a_td_discriminator_on_policy_rollouts():
     assert held["losses"].shape == (2, 40) and np.all(np.isfinite(held["losses"]))
     row, scores = stage.report(cfg, runner, held, runs.hyper)
     assert scores["epsilon"] == cfg.switch.epsilon
-    rates = [np.asarray(v) for k, v in scores.items() if k not in ("danger_rows", "epsilon")]
+    reports = ("danger_rows", "epsilon", "trade_off", "calibration")
+    rates = [np.asarray(v) for k, v in scores.items() if k not in reports]
     assert rates and all(np.all((0 <= v) & (v <= 1)) for v in rates)
     assert row["missed_danger"] == float(np.mean(np.float32(scores["missed_danger"])))
     obs = held["test"].obs[0, :5]

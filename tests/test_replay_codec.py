@@ -73,7 +73,11 @@ def _rollout_obs(scenario: str, levels: tuple[int, ...], envs_n=32, steps=25) ->
 
 @pytest.mark.parametrize(
     "scenario, levels",
-    [("mixed", (0, 1, 2, 3)), ("dynamic", (3,)), ("spheres_paper", (2,))],
+    [
+        ("mixed", (0, 1, 2, 3)),
+        pytest.param("dynamic", (3,), marks=pytest.mark.slow),  # make test-slow: suite time
+        pytest.param("spheres_paper", (2,), marks=pytest.mark.slow),
+    ],
 )
 def test_observation_codec_gives_the_envs_observations_back_bitwise(scenario, levels):
     for n_obstacles, obs in _rollout_obs(scenario, levels):

@@ -2,8 +2,9 @@
 recovery.bc_weight) x 2 seeds = 8 runs. Stages 1-2 are trained once per seed and
 shared; stage 3 in two static groups (bc on / off) of 4 runs each (that a sweep's run
 equals `msmar train`'s bitwise is in test_train_cli, beside its tiny run). The same
-table comes back after kill -9 and --resume, from 2 devices with the memory planner
-cutting the groups, and from the Ray engine with a worker killed mid-task."""
+table comes back after kill -9 and --resume, and the same rows from 2 devices with the
+memory planner cutting the groups and from the Ray engine with a worker killed mid-task
+(on the bc-off half of the grid)."""
 
 from __future__ import annotations
 
@@ -170,23 +171,38 @@ def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept):
     assert ("recovery", 2) in want and ("recovery", 4) not in want
     assert [(u["stage"], u["runs"]) for u in r["units"] if u["kind"] == "train"] == want
     assert r["devices"] == 2
+    _same_points(out, swept)
+
+
+def _same_points(out, swept) -> None:
+    """Each point of the sweep in `out` has the one-device local sweep's rows bitwise."""
     one = {p["label"]: p for p in json.loads((swept / "sweep.json").read_text())["points"]}
+    r = json.loads((out / "sweep.json").read_text())
     assert len(r["points"]) == 2
     for p in r["points"]:
         assert p["metrics"] == one[p["label"]]["metrics"]
         assert p["per_seed"] == one[p["label"]]["per_seed"]
 
 
-def test_ray_engine_retries_a_killed_worker_and_gives_the_same_table(work, swept):
+def test_ray_engine_retries_a_killed_worker_and_gives_the_same_rows(work, swept):
+    """The bc-off half of the grid (2 points x 2 seeds) through a local Ray cluster; a
+    worker killed inside stage 3: the unit is retried, resumes its checkpoint, and every
+    point's rows are the local sweep's bitwise (runs_axis map: a run's numbers do not
+    depend on the other runs of its group)."""
     out = work[0] / "sweep_ray"
-    proc = _sweep(work, out, "--quiet", "--engine", "ray")
+    root, base_env = work
+    cmd = [sys.executable, "-m", "msmar_jax", "sweep", str(root / "tiny.toml"), "--grid",
+           "switch.epsilon=-0.1,0.0", "--grid", "recovery.bc_weight=0", "--seeds", "2",
+           "--out", str(out), "--quiet", "--engine", "ray"]  # fmt: skip
+    proc = subprocess.Popen(cmd, env=base_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
     _wait_for(proc, lambda: _metrics_rows(out, "recovery") >= 2)
     killed = subprocess.run(["pkill", "-9", "-f", "ray::_ray_unit"], capture_output=True)
     assert killed.returncode == 0  # a worker was running a unit and is gone
     _done(proc)
     r = json.loads((out / "sweep.json").read_text())
     assert any(u["resumed"] for u in r["units"])  # the retried unit resumed its checkpoint
-    assert _table(out) == _table(swept)
+    _same_points(out, swept)
 
 
 def test_a_run_that_cannot_fit_is_refused_in_one_line(work, tmp_path, capsys):

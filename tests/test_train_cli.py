@@ -705,6 +705,7 @@ def test_thresholds_are_traced_one_compiled_call_for_all(finished, monkeypatch):
     assert fractions[0] >= fractions[1] >= fractions[2]  # a higher threshold switches less
 
 
+@pytest.mark.slow  # about 90 s; make test-slow
 def test_a_sweep_point_equals_msmar_train_of_its_config(work, finished):
     """`msmar sweep` of the one point that is the tiny config (its units go through the
     sweep's planner, results store and grouped trainer): bitwise the parameters of
@@ -735,3 +736,51 @@ def test_a_sweep_point_equals_msmar_train_of_its_config(work, finished):
     train_eval = json.loads((finished / "evaluation.json").read_text())
     msmar = next(m for m in train_eval["methods"] if m["method"] == "msmar")
     assert run_io.json_safe(r["best"]["test"]["per_seed"]) == msmar["per_seed"]
+
+
+def test_generalisation_table_pairs_the_policies_per_condition(finished, tmp_path):
+    """`msmar evaluate RUN --generalisation`: each condition's numbers are the run's two
+    policies evaluated there on the same keys (a curriculum level changes them: level 0
+    has 2 obstacles, the default `mixed` 12), the paired difference is the mean of the
+    per-seed differences, every rate's interval lies in [0, 1], and the three files
+    agree; bad conditions are one-line errors."""
+    import csv
+
+    from msmar_jax.runs import generalise
+
+    argv = ["evaluate", str(finished), "--generalisation", "--conditions", "mixed/flee/0",
+            "--episodes", "8", "--out", str(tmp_path / "gen")]  # fmt: skip
+    code, stdout, err = _cli(argv, True)
+    assert code == 0, err
+    table = json.loads((tmp_path / "gen" / "generalisation.json").read_text())
+    (row,) = table["conditions"]
+    assert row["condition"] == "mixed level 0 / flee" and table["episodes"] == 8
+    cfg, params = run_io.load_run(finished)
+    hyper = spec.RunSpec.of(METHOD, cfg).hyper
+    kw = {"episodes": 8, "scenario": "mixed", "evader": "flee"}
+    for policy, key in (("pursuit", "pursuit_only"), ("combined", "msmar")):
+        want = evaluate.evaluate_policy(METHOD, cfg, params, hyper, policy, level=0, **kw)
+        assert row["per_seed"][key] == json.loads(json.dumps(run_io.json_safe(want)))
+    default = evaluate.evaluate_policy(METHOD, cfg, params, hyper, "pursuit", **kw)
+    assert default != row["per_seed"]["pursuit_only"]  # the level reached the env
+    a, b = row["per_seed"]["msmar"], row["per_seed"]["pursuit_only"]
+    for m in generalise.TABLE_METRICS:
+        diff = row["msmar_minus_pursuit_only"][m]
+        assert diff["mean"] == pytest.approx(
+            np.mean([x[m] - y[m] for x, y in zip(a, b, strict=True)])
+        )
+        for side in ("pursuit_only", "msmar"):
+            v = row[side][m]
+            assert 0.0 <= v["ci95"][0] <= v["mean"] <= v["ci95"][1] <= 1.0
+        assert -1.0 <= diff["ci95"][0] <= diff["ci95"][1] <= 1.0
+    rows = list(csv.DictReader((tmp_path / "gen" / "generalisation.csv").open()))
+    cell = next(r for r in rows if r["metric"] == "crash_rate" and r["policy"] == "msmar")
+    assert float(cell["mean"]) == pytest.approx(row["msmar"]["crash_rate"]["mean"])
+    md = (tmp_path / "gen" / "generalisation.md").read_text()
+    assert md in stdout and "| mixed level 0 / flee | success_rate |" in md
+    for bad, needle in ((["--conditions", "mixed/fle"], "evader 'fle' must be one of"),
+                        (["--conditions", "mixed/flee/7"], "level must be in [0, 3]"),
+                        (["--conditions", "mixed"], "must be SCENARIO/EVADER"),
+                        (["--scenario", "mixed"], "leave out --scenario")):  # fmt: skip
+        code, err = _cli(["evaluate", str(finished), "--generalisation", *bad])
+        assert code == 2 and needle in err and len(err.strip().splitlines()) == 1, err

@@ -1,11 +1,17 @@
 """`msmar evaluate RUN_DIR [--episodes N] [--scenario S] [--evader E] [--policy P]
 [--json]`: a trained run's policy on held-out episodes (the test key stream shared by
-every method), every seed, as a table or as the DESIGN.md §4 JSON object."""
+every method), every seed, as a table or as the DESIGN.md §4 JSON object.
+
+`msmar evaluate RUN_DIR --generalisation [--conditions S/E[/L] ...] [--out DIR]`: the
+switching policy beside the run's pursuit policy in other scenarios, curriculum levels
+and evaders, no retraining (`runs.generalise`), written as generalisation.md/.csv/.json
+into DIR (default RUN_DIR) and printed."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import pathlib
 
 from msmar_jax.cli import add_run_options, int_in
 
@@ -37,6 +43,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="held-out key stream: test (default) or validation",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object (§4)")
+    parser.add_argument(
+        "--generalisation",
+        action="store_true",
+        help="MSMAR vs its pursuit policy in cylinders, mixed levels 0-3, dynamic and "
+        "against the advantage and straight evaders (paired), written as files",
+    )
+    parser.add_argument(
+        "--conditions",
+        nargs="+",
+        default=None,
+        metavar="S/E[/L]",
+        help="with --generalisation: these SCENARIO/EVADER[/LEVEL] conditions instead",
+    )
+    parser.add_argument(
+        "--out", type=pathlib.Path, default=None,
+        help="with --generalisation: the folder of its files (default RUN_DIR)",
+    )  # fmt: skip
 
 
 def run(args) -> int:
@@ -56,6 +79,10 @@ def run(args) -> int:
         raise ValueError(f"--policy={args.policy} must be one of {', '.join(method.policies)} "
                          f"for method {cfg.method}")  # fmt: skip
     runs = spec.RunSpec.of(method, cfg)
+    if args.generalisation:
+        return _generalisation(args, method, cfg, params, runs, episodes)
+    if args.conditions is not None or args.out is not None:
+        raise ValueError("--conditions and --out need --generalisation")
     kw = {"episodes": episodes, "scenario": args.scenario, "evader": args.evader,
           "stream": args.keys}  # fmt: skip
     thresholded = method.threshold is not None and method.threshold[0] == args.policy
@@ -73,4 +100,47 @@ def run(args) -> int:
             f"against {args.evader or cfg.eval_evader}"
         )
         print(evaluate.format_table([record]))
+    return 0
+
+
+def _generalisation(args, method, cfg, params, runs, episodes) -> int:
+    import envs
+    from msmar_jax.runs import generalise
+
+    if (
+        args.scenario
+        or args.evader
+        or args.policy != "combined"
+        or args.json
+        or (args.epsilon is not None)
+    ):
+        raise ValueError(
+            "--generalisation sets its own scenarios, evaders and policies: "
+            "leave out --scenario, --evader, --policy, --epsilon and --json"
+        )
+    conditions = generalise.CONDITIONS
+    if args.conditions is not None:
+        conditions = tuple(generalise.parse_condition(c) for c in args.conditions)
+    for c in conditions:
+        if c.scenario not in envs.SCENARIOS:
+            raise ValueError(f"--conditions {c.label}: scenario {c.scenario!r} must be one of "
+                             f"{', '.join(envs.SCENARIOS)}")  # fmt: skip
+        if c.evader not in envs.EVADERS:
+            raise ValueError(f"--conditions {c.label}: evader {c.evader!r} must be one of "
+                             f"{', '.join(envs.EVADERS)}")  # fmt: skip
+        if c.level is not None and not 0 <= c.level < len(envs.CURRICULUM):
+            raise ValueError(f"--conditions {c.label}: level must be in "
+                             f"[0, {len(envs.CURRICULUM) - 1}]")  # fmt: skip
+    out = args.out or args.run_dir
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: not a folder")
+    table = generalise.generalise(method, cfg, params, runs.hyper, conditions,
+                                  episodes=episodes, stream=args.keys)  # fmt: skip
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        paths = generalise.write(table, out)
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
+    print(generalise.markdown(table), end="")
+    print("wrote " + ", ".join(str(p) for p in paths))
     return 0

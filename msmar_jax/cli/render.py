@@ -55,7 +55,8 @@ def render_discriminator(run_dir: pathlib.Path, out: pathlib.Path) -> pathlib.Pa
         return None
     best = summary["trade_off"]["missed_at_false_alarm_0.1"]
     title = (f"{run_dir.name}: missed danger at false alarm <= 10%: "
-             + ", ".join(f"{b:.3f}" for b in best) + " (per run)")  # fmt: skip
+             + ", ".join("no danger row" if b is None else f"{b:.3f}" for b in best)
+             + " (per run)")  # fmt: skip
     try:
         return plotting.plot_discriminator(summary, out, title)
     except OSError as exc:

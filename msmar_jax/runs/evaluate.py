@@ -289,26 +289,30 @@ def danger_onsets(rows: dict, d_safe: float, max_lead: int = 20) -> dict:
 # ------------------------------------------------------------- a method's policies
 
 
-def _policy_episodes(method, cfg, name: str, env, max_steps: int, params, hyper, keys):
+def _policy_episodes(method, cfg, name: str, env, env_params, max_steps: int, params, hyper,
+                     keys):  # fmt: skip
     act = functools.partial(method.policies[name].act, cfg, params, hyper)
-    return run_episodes(env, env.params, act, keys, max_steps)
+    return run_episodes(env, env_params, act, keys, max_steps)
 
 
 def evaluate_policy(
     method, cfg, params: dict, hyper, policy: str, *, episodes: int | None = None,
     scenario: str | None = None, evader: str | None = None, stream: str = "test",
-    axis: str | None = None,
+    axis: str | None = None, level: int | None = None,
 ) -> list[dict]:  # fmt: skip
     """Per-run aggregates of `policy` over `episodes` held-out episodes of `stream`
     (shared by every method and run). `params` {stage: result} and `hyper` (the traced
-    values, e.g. the switch's epsilon) have a leading run axis [R]. Episodes run in
-    blocks of EVAL_BLOCK (memory), each block one compiled call for all runs."""
+    values, e.g. the switch's epsilon) have a leading run axis [R]. `level`: the
+    scenario at that curriculum level (envs.CURRICULUM). Episodes run in blocks of
+    EVAL_BLOCK (memory), each block one compiled call for all runs."""
     if policy not in method.policies:
         raise ValueError(f"policy={policy!r} must be one of {', '.join(method.policies)}")
     env = cfg.eval_env(scenario, evader)
+    env_params = env.params if level is None else envs.curriculum_params(env.params, level)
     keys = eval_keys(episodes or cfg.eval_episodes, stream)
     needed = {k: params[k] for k in method.policies[policy].stages}
-    one = functools.partial(_policy_episodes, method, cfg, policy, env, int(env.params.max_steps))
+    one = functools.partial(_policy_episodes, method, cfg, policy, env, env_params,
+                            int(env.params.max_steps))  # fmt: skip
     run = jax.jit(over_runs(one, (0, 0, None), axis or cfg.runs_axis))
     starts = range(0, keys.shape[0], EVAL_BLOCK)
     bar = tqdm.tqdm(starts, desc=f"evaluate {policy}", unit="block", file=sys.stderr,
