@@ -578,7 +578,9 @@ def plot_discriminator(summary: dict, path, title: str = "") -> pathlib.Path:
     window maximum y_n per bin of predicted max_k D_k (the diagonal is calibrated), and
     the fraction of rows with danger within n steps on a second axis."""
     t, c = summary["trade_off"], summary["calibration"]
-    missed, alarms = np.asarray(t["missed_danger"]), np.asarray(t["false_alarm"])  # [T, R]
+    # [T, R]; a run without danger rows has null (NaN) missed rates: no line
+    missed = np.asarray(t["missed_danger"], dtype=float)
+    alarms = np.asarray(t["false_alarm"], dtype=float)
     eps = np.asarray(t["epsilon"])
     configured = np.broadcast_to(np.asarray(summary["epsilon"], float), missed.shape[1:])
     fig = Figure(figsize=(11, 4.6))
