@@ -312,3 +312,20 @@ def test_save_writes_png_atomically(tmp_path):
         save(fig, a)
     assert a.read_bytes() == before  # the old file is kept whole, no temp file is left
     assert sorted(p.name for p in out.iterdir()) == ["curves.png", "trajectory.png"]
+
+
+def test_a_rate_panels_band_is_cut_to_its_bounds():
+    """Two runs of a capture rate, (0.0, 0.9) then (0.95, 1.0): the t(1) band at x0 is
+    0.45 +- 12.706 * 0.45 (far outside [0, 1]); with bounds (0, 1) its edges are 0 and 1
+    (at x1 0.975 +- 12.706 * 0.025 -> [0.657, 1]), the mean line unchanged."""
+    runs = np.array([[0.0, 0.95], [0.9, 1.0]])
+    panel = {"title": "capture", "xlabel": "env steps [-]", "ylabel": "rate [-]",
+             "series": {"m": {"x": [0.0, 1.0], "runs": runs}}, "bounds": (0.0, 1.0)}  # fmt: skip
+    ax = curves_figure([panel]).axes[0]
+    verts = np.concatenate([p.vertices for p in _bands(ax)[0].get_paths()])
+    at0 = verts[np.isclose(verts[:, 0], 0.0), 1]
+    at1 = verts[np.isclose(verts[:, 0], 1.0), 1]
+    half = scipy.stats.t.ppf(0.975, 1) * 0.025
+    np.testing.assert_allclose([at0.min(), at0.max()], [0.0, 1.0])
+    np.testing.assert_allclose([at1.min(), at1.max()], [0.975 - half, 1.0])
+    np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), [0.45, 0.975])

@@ -35,13 +35,17 @@ def _series(rep, name: str, stage: str, metric: str):
     return {"x": x, "runs": runs}
 
 
+RATE_CURVES = ("success", "crash", "danger")  # rates in [0, 1]: bands cut there
+
+
 def training_figure(rep):
     """Figure 3 of MSMAR's runs."""
 
     def panel(title, ylabel, stage, metric):
         s = _series(rep, "msmar", stage, metric)
-        return {"title": title, "xlabel": "env steps per run", "ylabel": ylabel,
-                "series": {"MSMAR": s}}  # fmt: skip
+        out = {"title": title, "xlabel": "env steps per run", "ylabel": ylabel,
+               "series": {"MSMAR": s}}  # fmt: skip
+        return {**out, "bounds": (0.0, 1.0)} if metric in RATE_CURVES else out
 
     disc = rep.disc_curves(rep.sweep, rep.by_name["msmar"])
     panels = [
@@ -71,7 +75,8 @@ def ablation_figure(rep):
             if s is not None:
                 series[rep.entries[n].label] = s
         panels.append({"title": f"stage 3: {ylabel}", "xlabel": "env steps per run",
-                       "ylabel": ylabel, "series": series})  # fmt: skip
+                       "ylabel": ylabel, "series": series,
+                       **({"bounds": (0.0, 1.0)} if metric in RATE_CURVES else {})})  # fmt: skip
     return rp.curves_figure(panels, "Recovery-stage learning of the ablations (paper Figure 4)")
 
 

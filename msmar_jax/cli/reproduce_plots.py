@@ -119,10 +119,12 @@ def curves_figure(panels: list[dict], title: str | None = None) -> Figure:
     """Learning curves, one subplot per panel (up to 3 in a row, 4 as 2 x 2).
 
     panel: {"title": str, "xlabel": str, "ylabel": str (both with units), "series":
-    {label: {"x": [T], "runs": [R, T], optional "color"}}, optional "ylim": (lo, hi)}.
-    Each series: its mean line (legend "label (n=R)", R the runs with any finite point)
-    and, when R >= 2, a translucent 95% t band (`curve_band`). A series label keeps one
-    colour across panels unless "color" is given.
+    {label: {"x": [T], "runs": [R, T], optional "color"}}, optional "ylim": (lo, hi),
+    optional "bounds": (lo, hi)}. Each series: its mean line (legend "label (n=R)", R the
+    runs with any finite point) and, when R >= 2, a translucent 95% t band (`curve_band`),
+    cut to "bounds" where given (a rate's band stays in (0, 1): the cut only removes
+    impossible values). A series label keeps one colour across panels unless "color" is
+    given.
     """
     if not panels:
         raise ValueError("curves_figure needs at least one panel")
@@ -144,6 +146,8 @@ def curves_figure(panels: list[dict], title: str | None = None) -> Figure:
             x, runs = _curves(s["x"], s["runs"], f"panel {p['title']!r}, series {label!r}")
             r = int((~np.isnan(runs)).any(axis=1).sum())
             mean, lo, hi = curve_band(runs)
+            if "bounds" in p:
+                lo, hi = np.clip(lo, *p["bounds"]), np.clip(hi, *p["bounds"])
             colour = s.get("color", colours[label])
             ax.plot(x, mean, color=colour, linewidth=1.6, label=f"{label} (n={r})")
             if r >= 2:
