@@ -155,3 +155,21 @@ def test_evaluate_summary_keeps_rates_in_the_unit_interval():
     assert out["success_time_s"]["seeds_without_success"] == 1
     table = evaluate.format_table([evaluate.method_record("msmar", seeds, 128)])
     assert "Wilson over 256 pooled episodes (2 seeds): success_rate, zero_danger_rate" in table
+
+
+def test_table_names_a_columns_own_interval_where_columns_differ():
+    """pursuit_only has a success on both seeds, msmar on one: the success time's
+    interval line names each column's (one seed: its value, no interval)."""
+    from msmar_jax.runs import evaluate
+
+    a = [{"success_rate": 0.5, "safe_rate": 0.9, "zero_danger_rate": 0.5, "success_time_s": 20.0,
+          "crash_rate": 0.0, "reach_avoid_rate": 0.1, "recovery_fraction": 0.1}] * 2  # fmt: skip
+    b = [dict(a[0]), dict(a[0], success_time_s=float("nan"))]
+    records = [
+        evaluate.method_record("pursuit_only", a, 128),
+        evaluate.method_record("msmar", b, 128),
+    ]
+    notes = evaluate.interval_notes(records)
+    assert "Student t over 2 seeds with a success: success_time_s (pursuit_only)" in notes
+    assert "one seed with a success: its value, no interval: success_time_s (msmar)" in notes
+    assert "percentile bootstrap over 2 seeds: safe_rate, recovery_fraction" in notes

@@ -136,7 +136,8 @@ def summarise(per_seed: list[dict[str, float]], episodes: int | None = None) -> 
                              "interval": "no seed with a success"}  # fmt: skip
             else:
                 ci = stats.mean_ci(finite)
-                how = f"Student t over {finite.size} seeds with a success"
+                how = (f"Student t over {finite.size} seeds with a success" if finite.size > 1
+                       else "one seed with a success: its value, no interval")  # fmt: skip
                 out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi], "interval": how}
             out[name]["seeds_without_success"] = int(values.size - finite.size)
             continue
@@ -202,12 +203,18 @@ def format_table(records: list[dict], paired_diff: dict | None = None) -> str:
 
 
 def interval_notes(records: list[dict], paired_diff: dict | None = None) -> list[str]:
-    """Which interval each metric of a table carries, one line per kind of interval."""
+    """Which interval each metric of a table carries, one line per kind of interval (a
+    metric whose interval differs between columns, e.g. a success time over fewer
+    seeds with a success, is named with its column)."""
     kinds: dict[str, list[str]] = {}
     for name in METRICS:
-        how = records[0]["metrics"][name].get("interval")
-        if how is not None:
-            kinds.setdefault(how, []).append(name)
+        hows = [r["metrics"][name].get("interval") for r in records]
+        for r, how in zip(records, hows, strict=True):
+            if how is None:
+                continue
+            entry = name if len(set(hows)) == 1 else f"{name} ({r['method']})"
+            if entry not in kinds.setdefault(how, []):
+                kinds[how].append(entry)
     notes = [f"{how}: {', '.join(names)}" for how, names in kinds.items()]
     if paired_diff is not None:
         paired_kinds: dict[str, list[str]] = {}
