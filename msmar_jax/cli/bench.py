@@ -55,6 +55,18 @@ def _positive_ints(text: str) -> tuple[int, ...]:
     return values
 
 
+def _choices(what: str, allowed: tuple[str, ...]):
+    def parse(text: str) -> tuple[str, ...]:
+        values = tuple(text.split(","))
+        bad = [v for v in values if v not in allowed]
+        if bad:
+            msg = f"{what} {bad[0]!r} is not one of {', '.join(allowed)}"
+            raise argparse.ArgumentTypeError(msg)
+        return values
+
+    return parse
+
+
 def _evaders(text: str) -> tuple[str, ...]:
     values = tuple(text.split(","))
     bad = [v for v in values if v not in EVADERS]
@@ -64,7 +76,8 @@ def _evaders(text: str) -> tuple[str, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=("env", "train", "sweep"), help="which benchmark")
+    parser.add_argument("what", choices=("env", "train", "sweep", "peers", "scaling"),
+                        help="which benchmark")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--quick", action="store_true",
                         help="smoke run: batch 64, short chunks and budgets")  # fmt: skip
@@ -75,8 +88,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--devices",
         type=int,
-        default=1,
-        help=f"split the JAX batch over N host devices ({DEVICE_FLAG}=N)",
+        default=None,
+        help=f"env: split the JAX batch over N host devices ({DEVICE_FLAG}=N, default 1); "
+        "peers, scaling: ours' and rejax's sharded cells use N (default 2)",
     )
     parser.add_argument("--repeats", type=int, default=3, help="timed JAX chunks (best kept)")
     parser.add_argument("--loop-budget", type=float, default=2.0,
@@ -84,6 +98,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vec-budget", type=float, default=2.0,
                         help="seconds per vectorised-NumPy cell (at least one step)")  # fmt: skip
     parser.add_argument("--no-numpy", action="store_true", help="JAX cells only")
+    parser.add_argument("--peers", type=_choices("peer", ("ours", "skrl", "rejax")),
+                        default=("ours", "skrl", "rejax"),
+                        help="peers: comma-separated subset of ours,skrl,rejax")  # fmt: skip
+    parser.add_argument("--shapes", type=_choices("shape", ("small", "authors")),
+                        default=("small", "authors"),
+                        help="peers: comma-separated subset of small,authors")  # fmt: skip
+    parser.add_argument("--scenarios", type=_choices("scenario", ("pursuit", "spheres_paper")),
+                        default=("pursuit", "spheres_paper"),
+                        help="peers: comma-separated subset of pursuit,spheres_paper")  # fmt: skip
+    parser.add_argument("--runs", type=_positive_ints, default=None,
+                        help="peers: numbers of runs (default 1,16); scaling: the runs axis "
+                             "(default 1,2,4,...,64)")  # fmt: skip
+    parser.add_argument("--plot", default=None, metavar="PNG",
+                        help="scaling: also draw the curves into this PNG")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- setup
@@ -402,7 +430,33 @@ def _child_argv(args) -> list[str]:
     return argv
 
 
+def _peers(args) -> int:
+    from msmar_jax import peers as peers_
+    from msmar_jax.cli import bench_peers
+
+    for peer in args.peers:
+        if peer != "ours" and peers_.missing(peer):
+            print(f"msmar bench: error: --peers {peer} needs {', '.join(peers_.missing(peer))} "
+                  "(install the extra: pip install -e '.[peers]')", file=sys.stderr)  # fmt: skip
+            return 2
+    runs = args.runs or ((1, 2) if args.quick else bench_peers.RUNS)
+    devices = args.devices or 2
+    report = bench_peers.bench_peers(args.shapes, args.scenarios, args.peers, runs, devices,
+                                     args.quick, log=_log)  # fmt: skip
+    if args.json:
+        print(json.dumps(report))
+    else:
+        bench_peers.print_table(report)
+    return 0
+
+
 def run(args) -> int:
+    if args.what == "peers":
+        return _peers(args)
+    if args.what == "scaling":
+        from msmar_jax.cli import bench_scaling
+
+        return bench_scaling.run(args, _log)
     if args.what == "sweep":
         from msmar_jax.cli import bench_sweep
 
@@ -426,6 +480,7 @@ def run(args) -> int:
         else:
             bench_train.print_table(report)
         return 0
+    args.devices = args.devices or 1
     if args.devices < 1 or args.repeats < 1 or args.loop_budget <= 0 or args.vec_budget <= 0:
         print("msmar bench: error: --devices and --repeats must be >= 1 and the budgets > 0",
               file=sys.stderr)  # fmt: skip
