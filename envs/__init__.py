@@ -6,7 +6,13 @@ flax only; never msmar_jax.
     state = env.step(state, jnp.zeros(3))
 """
 
-from envs.brax_env import FreshAutoResetWrapper, PursuitEnv, auto_reset_step, make
+from envs.brax_env import (
+    FreshAutoResetWrapper,
+    PursuitEnv,
+    auto_reset_step,
+    batch_auto_reset_step,
+    make,
+)
 from envs.core import GameState, StepInfo, failure_margin, reset, step, target_margin
 from envs.observation import EGO_SIZE, OBSTACLE_FEATURES, observation_size, split_observation
 from envs.params import (
@@ -23,6 +29,7 @@ from envs.params import (
 __all__ = [
     "CURRICULUM", "EGO_SIZE", "EVADERS", "OBSTACLE_FEATURES", "SCENARIOS", "EnvConfig",
     "EnvParams", "FreshAutoResetWrapper", "GameState", "PursuitEnv", "StepInfo",
-    "auto_reset_step", "curriculum_params", "failure_margin", "make", "make_params",
-    "observation_size", "reset", "split_observation", "stack_params", "step", "target_margin",
+    "auto_reset_step", "batch_auto_reset_step", "curriculum_params", "failure_margin", "make",
+    "make_params", "observation_size", "reset", "split_observation", "stack_params", "step",
+    "target_margin",
 ]  # fmt: skip

@@ -139,6 +139,48 @@ def auto_reset_step(
     return _restart_done(env, stepped, params), stepped
 
 
+def batch_auto_reset_step(
+    env: PursuitEnv, state: brax_base.State, action: jax.Array, params: EnvParams | None = None,
+    slots: int | None = None,
+) -> tuple[brax_base.State, brax_base.State]:  # fmt: skip
+    """:func:`auto_reset_step` of a batch [B] of envs, with fresh starts built only for
+    the envs that finished: up to `slots` of them per step (their indices gathered,
+    `slots` starts drawn, scattered back); a step where more than `slots` finish takes
+    the path that resets every env. Bitwise the same states as vmapping
+    :func:`auto_reset_step` (the same keys, the same per-env arithmetic), for any
+    `slots`; `slots` None: B // 16 + 1.
+
+    Worth it where the step is cheap next to a reset (the `straight` evader) and the
+    batch is not vmapped again from outside: under an outer `jax.vmap` the `lax.cond`
+    becomes a select that runs both paths."""
+    params = env.params if params is None else params
+    stepped = jax.vmap(lambda s, a: env.step(s, a, params))(state, action)
+    b = stepped.done.shape[0]
+    k = min(b, b // 16 + 1 if slots is None else slots)
+    done = stepped.done > 0
+
+    def every(st):
+        return _restart_done(env, st, params)
+
+    def few(st):
+        idx = jnp.nonzero(done, size=k, fill_value=b)[0]  # b: no env (dropped below)
+        keys = st.pipeline_state.key[jnp.minimum(idx, b - 1)]
+        fresh = jax.vmap(lambda key: env.reset(jax.random.fold_in(key, 1), params))(keys)
+
+        def put(old, new):
+            return old.at[idx].set(new, mode="drop")
+
+        return st.replace(
+            pipeline_state=jax.tree.map(put, st.pipeline_state, fresh.pipeline_state),
+            obs=put(st.obs, fresh.obs),
+            metrics={**st.metrics, **{n: put(st.metrics[n], a) for n, a in fresh.metrics.items()}},
+        )
+
+    if k >= b:
+        return every(stepped), stepped
+    return jax.lax.cond(jnp.sum(done) <= k, few, every, stepped), stepped
+
+
 class FreshAutoResetWrapper(Wrapper):
     """brax-style auto-reset with fresh starts: like brax's `AutoResetWrapper`, but a done
     env restarts from a newly drawn start. Steps through the wrappers it wraps (e.g.

@@ -162,3 +162,26 @@ def test_int_parameters_take_the_int32_range_and_no_more(key):
         ValueError, match=rf"{key}=2147483648 must be an integer in \[\d, 2147483647\]"
     ):
         envs.make(**{key: 2**31})
+
+
+@pytest.mark.parametrize("slots", [1, 3, None, 64])
+def test_batch_auto_reset_is_bitwise_the_per_env_auto_reset(slots):
+    """Fresh starts built only for the finished envs (`slots` at most per step; the
+    truncation step, where every env finishes at once, takes the reset-all path) give
+    bitwise the states, observations, rewards and metrics of vmapping auto_reset_step."""
+    env = envs.make("spheres", evader="straight", max_obstacles=16, n_obstacles=8, max_steps=6)
+    b = 64
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(4), b))
+    per_env = jax.jit(jax.vmap(lambda s, a: envs.auto_reset_step(env, s, a)))
+    batch = jax.jit(lambda s, a: envs.batch_auto_reset_step(env, s, a, slots=slots))
+    a_state, b_state = state, state
+    finished = []
+    for k in range(14):
+        action = jax.random.uniform(jax.random.PRNGKey(k), (b, 3), minval=-1.0, maxval=1.0)
+        a_state, a_step = per_env(a_state, action)
+        b_state, b_step = batch(b_state, action)
+        for got, want in ((b_state, a_state), (b_step, a_step)):
+            for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=f"step {k}")
+        finished.append(int(np.sum(np.asarray(a_step.done) > 0)))
+    assert any(0 < n <= 3 for n in finished) and max(finished) == b  # both paths taken

@@ -165,6 +165,30 @@ def test_resume_after_sigkill_is_bitwise_equal(work, finished):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow  # a second tiny run on 2 host devices (about 4 minutes); make test-slow
+def test_devices_2_is_bitwise_one_device(work, finished):
+    """`msmar train --devices 2`: the 2 seeds sharded over 2 host devices give bitwise
+    the rows, the evaluation and the params of the one-device run."""
+    out = work[0] / "two_devices"
+    root, env = work
+    env = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    proc = _train((root, env), out, "--devices", "2")
+    _, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, stderr
+    assert _rows(out) == _rows(finished)
+    assert (out / "evaluation.json").read_text() == (finished / "evaluation.json").read_text()
+    _, a = run_io.load_run(finished)
+    _, b = run_io.load_run(out)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_devices_must_divide_the_seeds(work, capsys):
+    assert cli.main(["train", str(work[0] / "tiny.toml"), "--seeds", "3", "--devices", "2",
+                     "--out", str(work[0] / "odd")]) == 2  # fmt: skip
+    assert "--devices 2 must divide the seeds (3)" in capsys.readouterr().err
+
+
 def test_checkpoint_round_trip_restores_everything(tmp_path):
     cfg = config.resolve(tomllib.loads(TINY), "tiny")
     t = trainer.Trainer(cfg, tmp_path, progress=False)

@@ -3,10 +3,13 @@
 Setting: scenario `spheres`, 16 obstacle slots with 5 active, evaders flee, advantage
 and straight. Every backend steps with auto-reset and random actions in [-1, 1]^3.
 
-- `jax`: a jitted `lax.scan` chunk of K steps of ``envs.auto_reset_step`` vmapped over
-  the batch, actions drawn inside from an explicit carried key. Compile excluded (timed apart),
-  one warm-up chunk, then the best of `--repeats` chunks (block_until_ready). With
-  ``--devices N`` the batch is split over N forced host devices with `shard_map`.
+- `jax`: a jitted `lax.scan` chunk of K auto-reset steps of the batch: by default
+  ``envs.batch_auto_reset_step`` (fresh starts built only for the envs that finished;
+  bitwise the per-env one), ``--auto-reset env`` the vmapped ``envs.auto_reset_step``
+  that training steps use; actions drawn inside from an explicit carried key. Compile
+  excluded (timed apart), one warm-up chunk, then the best of `--repeats` chunks
+  (block_until_ready). With ``--devices N`` the batch is split over N forced host
+  devices with `shard_map`.
 - `numpy_loop`: :func:`envs.numpy_reference.step_single` in a Python loop over the envs
   of the batch, for a wall-clock budget per cell (partial sweeps count: each env step
   is a whole env step; nothing is extrapolated).
@@ -42,6 +45,7 @@ CHUNK_STEPS = {1: 500, 256: 100, 4096: 25, 16384: 8}
 QUICK = {"batches": (64,), "loop_batches": (1,), "vec_batches": (64,), "chunk": 10,
          "repeats": 1, "loop_budget": 0.2, "vec_budget": 0.2}  # fmt: skip
 DEVICE_FLAG = "--xla_force_host_platform_device_count"
+AUTO_RESET = {"mode": "batch"}  # set from --auto-reset
 
 
 def _positive_ints(text: str) -> tuple[int, ...]:
@@ -98,6 +102,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vec-budget", type=float, default=2.0,
                         help="seconds per vectorised-NumPy cell (at least one step)")  # fmt: skip
     parser.add_argument("--no-numpy", action="store_true", help="JAX cells only")
+    parser.add_argument("--auto-reset", choices=("batch", "env"), default="batch",
+                        help="env: fresh starts built only for the finished envs (batch, "
+                             "envs.batch_auto_reset_step) or for every env (env, vmapped "
+                             "envs.auto_reset_step, what training steps use)")  # fmt: skip
     parser.add_argument("--peers", type=_choices("peer", ("ours", "skrl", "rejax")),
                         default=("ours", "skrl", "rejax"),
                         help="peers: comma-separated subset of ours,skrl,rejax")  # fmt: skip
@@ -175,7 +183,10 @@ def _jax_chunk(jax, envs, env, local_batch: int, steps: int):
         key, k_act = prng.split(key, 2)
         u = prng.uniform(k_act, 3 * local_batch).reshape(local_batch, 3)
         action = prng.scale(u, -1.0, 1.0)
-        state, _ = jax.vmap(lambda s, a: envs.auto_reset_step(env, s, a))(state, action)
+        if AUTO_RESET["mode"] == "batch":
+            state, _ = envs.batch_auto_reset_step(env, state, action)
+        else:
+            state, _ = jax.vmap(lambda s, a: envs.auto_reset_step(env, s, a))(state, action)
         return (state, key), None
 
     def chunk(state, key):
@@ -425,6 +436,7 @@ def _child_argv(args) -> list[str]:
             "--vec-budget", str(args.vec_budget)]  # fmt: skip
     if args.batches:
         argv += ["--batches", ",".join(map(str, args.batches))]
+    argv += ["--auto-reset", args.auto_reset]
     argv += [flag for flag, on in (("--json", args.json), ("--quick", args.quick),
                                    ("--no-numpy", args.no_numpy)) if on]  # fmt: skip
     return argv
@@ -494,7 +506,9 @@ def run(args) -> int:
         print(f"msmar bench: error: --devices {args.devices} but JAX has {len(jax.devices())} "
               f"(set XLA_FLAGS={DEVICE_FLAG}={args.devices})", file=sys.stderr)  # fmt: skip
         return 2
+    AUTO_RESET["mode"] = args.auto_reset
     report = bench_env(args)
+    report["auto_reset"] = args.auto_reset
     if args.json:
         print(json.dumps(report))
     else:

@@ -31,7 +31,10 @@ DEVICE_FLAG = "--xla_force_host_platform_device_count"
 # vector steps timed per cell (ours: chunk steps x chunks; skrl: steps after a warm-up
 # that holds the replay fill; rejax: long - short trainings), by shape and runs
 STEPS = {
-    ("small", 1): 500, ("small", 16): 200, ("authors", 1): 20, ("authors", 16): 6,
+    ("small", 1): 500,
+    ("small", 16): 200,
+    ("authors", 1): 20,
+    ("authors", 16): 6,
 }
 QUICK_STEPS = 20
 
@@ -123,20 +126,24 @@ def env_backends(shapes_, scenarios) -> list[dict]:
     return out
 
 
-def torch_matmul_flops(n: int = 1024, repeats: int = 20, threads: int = 2) -> float | None:
+def torch_matmul_flops(sizes=(1024, 2048), repeats: int = 10, threads: int = 2):
+    """torch's float32 dense matmul FLOP/s at `threads` threads (best over sizes)."""
     try:
         import torch
     except ImportError:
         return None
     torch.set_num_threads(threads)
-    a = torch.randn(n, n)
-    a @ a
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
+    rates = []
+    for n in sizes:
+        a = torch.randn(n, n)
         a @ a
-        best = min(best, time.perf_counter() - t)
-    return 2.0 * n**3 / best
+        best = float("inf")
+        for _ in range(repeats):
+            t = time.perf_counter()
+            a @ a
+            best = min(best, time.perf_counter() - t)
+        rates.append(2.0 * n**3 / best)
+    return max(rates)
 
 
 def bench_peers(shapes_, scenarios, peers, runs, devices: int = 2, quick: bool = False,
@@ -203,7 +210,7 @@ def print_table(report: dict) -> None:
           + ", ".join(f"{k} {v}" for k, v in report["versions"].items()))  # fmt: skip
     mm = report["matmul_flop_s"]
     tm = report.get("torch_matmul_flop_s")
-    print(f"dense matmul 1024^3 f32: JAX {mm / 1e9:.1f} GFLOP/s"
+    print(f"dense matmul f32 (best of 1024^3, 2048^3): JAX {mm / 1e9:.1f} GFLOP/s"
           + (f", torch {tm / 1e9:.1f} GFLOP/s" if tm else ""))  # fmt: skip
     for e in report.get("env_backends", []):
         print(f"vector env for skrl, {e['scenario']}, {e['envs']} envs, {e['backend']}: "

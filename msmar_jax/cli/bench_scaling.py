@@ -47,8 +47,10 @@ def print_table(report: dict) -> None:
     one = next((r for r in report["runs"] if r["runs"] == 1), None)
     for r in report["runs"]:
         cost = r["runs"] * one["updates_per_s"] / r["updates_per_s"] if one else float("nan")
-        print(f"{r['runs']:>5} {r['devices']:>7} {r['env_steps_per_s']:>12,.0f} "
-              f"{r['updates_per_s']:>14,.0f} {r['updates_per_s_per_run']:>8,.1f} {cost:>12.1f}x")
+        print(
+            f"{r['runs']:>5} {r['devices']:>7} {r['env_steps_per_s']:>12,.0f} "
+            f"{r['updates_per_s']:>14,.0f} {r['updates_per_s_per_run']:>8,.1f} {cost:>12.1f}x"
+        )
     print("env batch (JAX env, flee, 16 slots / 5 active)")
     print(f"{'batch':>6} {'env steps/s':>12}")
     for b in report["batches"]:

@@ -30,20 +30,24 @@ def _quiet_imports():
     return jax
 
 
-def matmul_flops(n: int = 1024, repeats: int = 20) -> float:
-    """Measured float32 dense matmul FLOP/s (n x n @ n x n, jitted, best of repeats)."""
+def matmul_flops(sizes=(1024, 2048), repeats: int = 10) -> float:
+    """Measured float32 dense matmul FLOP/s: the best over square sizes n (n x n @ n x n,
+    jitted, best of `repeats` each), the machine's attainable dense peak."""
     jax = _quiet_imports()
     import jax.numpy as jnp
 
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
+    rates = []
+    for n in (sizes,) if isinstance(sizes, int) else sizes:
+        a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+        f = jax.jit(lambda x: x @ x)
         f(a).block_until_ready()
-        best = min(best, time.perf_counter() - t)
-    return 2.0 * n**3 / best
+        best = float("inf")
+        for _ in range(repeats):
+            t = time.perf_counter()
+            f(a).block_until_ready()
+            best = min(best, time.perf_counter() - t)
+        rates.append(2.0 * n**3 / best)
+    return max(rates)
 
 
 def update_flops_per_s(seeds: int, repeats: int = 20) -> dict:
@@ -81,15 +85,19 @@ def update_flops_per_s(seeds: int, repeats: int = 20) -> dict:
     return {"seeds": seeds, "flops_per_update_call": flops, "seconds": best, "flop_s": flops / best}
 
 
-def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
+def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap", devices: int = 1) -> dict:
     """Train `chunks` learning chunks of 100 steps of the default config's `stage` for
     `seeds` seeds, through the same stage objects and compiled chunk as `msmar train`
-    (`runs.spec.chunk_fn`), the runs mapped as `axis` ("vmap" or "map"); the stages it
+    (`runs.spec.chunk_fn`), the runs mapped as `axis` ("vmap" or "map") and, with
+    `devices` > 1, sharded over that many host devices as `msmar sweep --devices` runs a
+    unit (`spec.PerDevice`: one block of runs per device, at once); the stages it
     reads are freshly initialised (the timing does not depend on what they learnt).
     Beside the peak RSS: the stage's memory estimate (`Stage.memory`, what `msmar train`
     checks) and the temporaries XLA allocates inside the compiled chunk (a copy of the
     runners there shows up in `xla_temp_mb`)."""
     jax = _quiet_imports()
+
+    import dataclasses
 
     from msmar_jax import methods
     from msmar_jax.methods.msmar.config import PipelineConfig
@@ -98,11 +106,12 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
     cfg = PipelineConfig(seeds=seeds, runs_axis=axis, chunk_steps=100)
     method = methods.get(cfg.method)
     runs = spec.RunSpec.of(method, cfg)
+    runs = dataclasses.replace(runs, mesh=spec.runs_mesh(devices))
     st = method.stage(stage)
-    frozen = {n: jax.vmap(method.stage(n).result)(spec.init(method.stage(n), cfg, runs))
+    frozen = {n: runs.place(jax.vmap(method.stage(n).result)(spec.init(method.stage(n), cfg, runs)))
               for n in st.reads}  # fmt: skip
     runner = spec.init(st, cfg, runs)
-    fn = spec.chunk_fn(st, cfg, True, axis)
+    fn = spec.chunk_fn(st, cfg, True, axis, runs.mesh)
     level = st.blocks(cfg)[-1].level
     args = (frozen, runs.hyper, st.env_params(cfg, level))
     t = time.perf_counter()
@@ -123,6 +132,7 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
         "stage": stage,
         "seeds": seeds,
         "axis": axis,
+        "devices": devices,
         "env_steps_per_s": env_steps / wall,
         "updates_per_s": updates / wall,
         "compile_s": compile_s,
@@ -132,17 +142,26 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
     }
 
 
-def run_cell(stage: str, seeds: int, chunks: int, axis: str = "vmap") -> dict:
-    cmd = [sys.executable, "-m", "msmar_jax.cli.bench_train", stage, str(seeds), str(chunks), axis]
-    out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ.copy())
+def run_cell(stage: str, seeds: int, chunks: int, axis: str = "vmap", devices: int = 1) -> dict:
+    cmd = [sys.executable, "-m", "msmar_jax.cli.bench_train", stage, str(seeds), str(chunks), axis,
+           str(devices)]  # fmt: skip
+    env = os.environ.copy()
+    flag = "--xla_force_host_platform_device_count"
+    flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if flag not in f)
+    env["XLA_FLAGS"] = f"{flags} {flag}={devices}".strip()
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_train(seed_counts=(1, 16), chunks: int = 3) -> dict:
-    """Each stage at 1 seed and at 16 seeds vmapped, and at 16 seeds with runs_axis "map"
-    (one after another in the compiled call: the default, width-independent)."""
-    cells = [(n, "vmap") for n in seed_counts] + [(max(seed_counts), "map")]
-    results = [run_cell(s, n, chunks, axis) for s in STAGES for n, axis in cells]
+def bench_train(seed_counts=(1, 16), chunks: int = 3, devices: int = 2) -> dict:
+    """Each stage at 1 seed and at 16 seeds vmapped, at 16 seeds with runs_axis "map"
+    (one after another in the compiled call: the default, width-independent), and at 16
+    seeds over `devices` host devices (vmap and map within each device)."""
+    top = max(seed_counts)
+    cells = [(n, "vmap", 1) for n in seed_counts] + [(top, "map", 1)]
+    if devices > 1:
+        cells += [(top, "vmap", devices), (top, "map", devices)]
+    results = [run_cell(s, n, chunks, axis, d) for s in STAGES for n, axis, d in cells]
     machine = f"{platform.machine()} {os.cpu_count()} cores"
     return {
         "machine": machine,
@@ -154,11 +173,11 @@ def bench_train(seed_counts=(1, 16), chunks: int = 3) -> dict:
 
 def print_table(report: dict) -> None:
     print(f"machine: {report['machine']}")
-    print(f"{'stage':>9} {'seeds':>5} {'axis':>5} {'env steps/s':>12} {'updates/s':>10} "
+    print(f"{'stage':>9} {'seeds':>5} {'axis':>5} {'dev':>3} {'env steps/s':>12} {'updates/s':>10} "
           f"{'compile s':>9} {'peak MB':>8} {'estimate MB':>11} {'XLA temp MB':>11}")  # fmt: skip
     for r in report["results"]:
         print(
-            f"{r['stage']:>9} {r['seeds']:>5} {r.get('axis', 'vmap'):>5} "
+            f"{r['stage']:>9} {r['seeds']:>5} {r.get('axis', 'vmap'):>5} {r.get('devices', 1):>3} "
             f"{r['env_steps_per_s']:>12.0f} "
             f"{r['updates_per_s']:>10.0f} {r['compile_s']:>9.1f} {r['peak_rss_mb']:>8.0f} "
             f"{r['estimate_mb']:>11.0f} {r['xla_temp_mb']:>11.0f}"
@@ -168,15 +187,21 @@ def print_table(report: dict) -> None:
     for u in report["update_flop_s"]:
         print(f"DDPG update, {u['seeds']} seeds: {u['flop_s'] / 1e9:.2f} GFLOP/s "
               f"({100 * u['flop_s'] / mm:.1f}% of matmul)")  # fmt: skip
-    by = {(r["stage"], r["seeds"], r.get("axis", "vmap")): r for r in report["results"]}
+    by = {(r["stage"], r["seeds"], r.get("axis", "vmap"), r.get("devices", 1)): r
+          for r in report["results"]}  # fmt: skip
     for stage in STAGES:
-        one = by.get((stage, 1, "vmap"))
-        for axis in ("vmap", "map"):
-            if one and (stage, 16, axis) in by:
-                ratio = by[(stage, 16, axis)]["env_steps_per_s"] / one["env_steps_per_s"]
-                print(f"{stage}: 16 seeds ({axis}) give {ratio:.1f}x the env steps/s of one")
+        one = by.get((stage, 1, "vmap", 1))
+        for (st, n, axis, d), r in by.items():
+            if one and st == stage and n > 1:
+                ratio = r["env_steps_per_s"] / one["env_steps_per_s"]
+                print(
+                    f"{stage}: {n} seeds ({axis}, {d} device(s)) give {ratio:.1f}x the env "
+                    f"steps/s of one: they cost {n / ratio:.1f}x one seed's wall time"
+                )
 
 
 if __name__ == "__main__":
     stage, seeds, chunks = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-    print(json.dumps(worker(stage, seeds, chunks, *sys.argv[4:5])))
+    axis = sys.argv[4] if len(sys.argv) > 4 else "vmap"
+    devices = int(sys.argv[5]) if len(sys.argv) > 5 else 1
+    print(json.dumps(worker(stage, seeds, chunks, axis, devices)))

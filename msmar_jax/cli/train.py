@@ -1,5 +1,5 @@
 """`msmar train [CONFIG] [--profile P] [--method M] [--seeds N] [--set K=V ...] [--out DIR]
-[--resume]`: train every seed of a method, evaluate it, and write the run directory
+[--resume] [--devices N]`: train every seed of a method, evaluate it, and write the run directory
 (config.toml, checkpoints/, metrics.jsonl/.csv, tb/, evaluation.json, params/)."""
 
 from __future__ import annotations
@@ -45,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="reuse stages 1-2 (pursuit policy, discriminator) of RUN_DIR, whose config "
         "must agree on them, or only stage 1 when the discriminator's keys differ",
     )
+    parser.add_argument(
+        "--devices", type=int_in(1), default=1,
+        help="shard the seeds over this many JAX devices (on a CPU: host devices, one per "
+        "core; must divide the seeds); bitwise the same numbers as one device",
+    )  # fmt: skip
     parser.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -75,7 +80,31 @@ def check_memory(cfg, available: int | None = None) -> dict[str, int]:
     return need
 
 
+def runs_on_devices(cfg, devices: int):
+    """The runs of `msmar train` sharded over `devices` JAX devices (None for one)."""
+    import dataclasses
+
+    import jax
+
+    from msmar_jax import methods
+    from msmar_jax.runs import config, spec
+
+    if devices == 1:
+        return None
+    if cfg.seeds % devices:
+        raise config.ConfigError(f"--devices {devices} must divide the seeds ({cfg.seeds})")
+    if devices > len(jax.devices()):
+        raise config.ConfigError(f"--devices {devices}: JAX sees {len(jax.devices())} device(s); "
+                                 "on a CPU set XLA_FLAGS=--xla_force_host_platform_device_count=N "
+                                 "before anything starts JAX")  # fmt: skip
+    runs = spec.RunSpec.of(methods.get(cfg.method), cfg)
+    return dataclasses.replace(runs, mesh=spec.runs_mesh(devices))
+
+
 def run(args) -> int:
+    from msmar_jax.cli.sweep import _force_host_devices
+
+    _force_host_devices(args.devices)
     from msmar_jax.runs import config, evaluate, memory, run_io, trainer
 
     out = args.out
@@ -92,8 +121,9 @@ def run(args) -> int:
     else:
         cfg = resolve_config(args)
     need = check_memory(cfg)
+    runs = runs_on_devices(cfg, args.devices)
     with run_io.RunLock(out):  # one writer per run directory, before any output
-        t = trainer.Trainer(cfg, out, progress=not args.quiet)
+        t = trainer.Trainer(cfg, out, progress=not args.quiet, runs=runs)
         n_tasks = len(t.tasks)
         print(
             f"msmar train: {cfg.method}, {cfg.seeds} seeds, {n_tasks} tasks, memory "

@@ -14,7 +14,7 @@ import optax
 from flax import struct
 
 from msmar_jax.core import checks, replay
-from msmar_jax.core.networks import ENCODER_KINDS, Actor, Critic
+from msmar_jax.core.networks import ENCODER_KINDS, FLAT, Actor, Critic
 
 Metrics = dict[str, jax.Array]
 
@@ -25,7 +25,9 @@ class DDPGConfig:
 
     Bounds (`checks`): 1..16 hidden layers of 1..8192 units, batch_size <= 65_536,
     batch_size <= buffer_capacity <= 2**30, envs_per_seed <= 65_536, updates_per_step
-    <= 1024, max_obstacles <= 256, max_grad_norm in (0, 1e6]."""
+    <= 1024, max_obstacles <= 256, max_grad_norm in (0, 1e6]. `encoder`: None (the ego
+    features only), "flat" (the whole flat observation into the MLP) or an obstacle
+    encoder of `networks.ENCODER_KINDS`."""
 
     actor_hidden: tuple[int, ...] = (128, 128)
     critic_hidden: tuple[int, ...] = (128, 128)
@@ -45,7 +47,7 @@ class DDPGConfig:
         checks.int_in(self, self.batch_size, checks.BUFFER, "buffer_capacity")
         checks.int_in(self, 0, checks.OBSTACLES, "max_obstacles")
         checks.in_range(self, "max_grad_norm", 0.0, 1e6, lo_open=True)
-        checks.one_of(self, "encoder", (None, *ENCODER_KINDS))
+        checks.one_of(self, "encoder", (None, FLAT, *ENCODER_KINDS))
 
     def actor(self, action_size: int = 3) -> Actor:
         return Actor(self.actor_hidden, action_size, self.max_obstacles, self.encoder)

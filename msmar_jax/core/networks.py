@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from envs.observation import EGO_SIZE, OBSTACLE_FEATURES
 
 ENCODER_KINDS = ("attention", "lstm", "mlp", "rnn")
+FLAT = "flat"  # ObsTorso: no encoder, the whole flat observation
 
 Activation = Callable[[jax.Array], jax.Array]
 
@@ -196,7 +197,9 @@ def make_encoder(
 
 class ObsTorso(nn.Module):
     """Features of a flat observation [..., OBS]: ego [..., E], or [ego, z] with an
-    obstacle encoder over the max_obstacles slots."""
+    obstacle encoder over the max_obstacles slots, or (encoder "flat") the whole flat
+    observation, obstacle slots and mask included, for a plain MLP over all of it (the
+    form other libraries' DDPG takes; `msmar bench peers` uses it)."""
 
     max_obstacles: int
     encoder: str | None = None
@@ -208,6 +211,8 @@ class ObsTorso(nn.Module):
         ego = obs[..., :EGO_SIZE]
         if self.encoder is None:
             return ego
+        if self.encoder == FLAT:
+            return obs
         n, f = self.max_obstacles, OBSTACLE_FEATURES
         obstacles = obs[..., EGO_SIZE : EGO_SIZE + n * f].reshape(obs.shape[:-1] + (n, f))
         mask = obs[..., EGO_SIZE + n * f : EGO_SIZE + n * f + n]

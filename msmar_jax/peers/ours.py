@@ -16,7 +16,7 @@ def ddpg_config(shape: Shape, max_obstacles: int):
     return ddpg.DDPGConfig(
         actor_hidden=shape.hidden, critic_hidden=shape.hidden, batch_size=shape.batch,
         buffer_capacity=shape.buffer, envs_per_seed=shape.envs,
-        updates_per_step=shape.updates_per_step, encoder=None, max_obstacles=max_obstacles,
+        updates_per_step=shape.updates_per_step, encoder="flat", max_obstacles=max_obstacles,
     )  # fmt: skip
 
 

@@ -45,17 +45,27 @@ def make_env(scenario: str):
 
 
 def update_flops(shape: Shape, obs: int, action: int = 3) -> float:
-    """Multiply-add FLOPs of one DDPG update's dense layers (2 per multiply-add): the
-    critic step (target actor and target critic forward, critic forward and backward:
-    the backward is 2x a forward) and the actor step (actor and critic forward, the
-    critic's input gradient (1x) and the actor's backward (2x)): the least work an update
-    needs, the same count for every peer. Biases, activations and Adam are left out."""
+    """FLOPs (2 per multiply-add) of the dense layers of one DDPG update, the least work
+    an update needs (the same count for every peer; biases, activations, clipping and
+    Adam left out):
+    - critic step: target actor and target critic forward, critic forward, the critic's
+      weight gradients (1x a forward) and input gradients of every layer but the first;
+    - actor step: actor and critic forward, dQ/da back through the critic (every layer
+      but the first, whose input gradient is needed for the 3 action columns only),
+      the actor's weight gradients and input gradients of every layer but the first."""
 
-    def mlp(sizes):
-        return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    def pairs(sizes):
+        return list(zip(sizes[:-1], sizes[1:], strict=True))
 
-    actor = mlp((obs, *shape.hidden, action))
-    critic = mlp((obs + action, *shape.hidden, 1))
-    critic_step = actor + critic + 3 * critic  # target pi', target Q', Q fwd + bwd (2x)
-    actor_step = 3 * actor + 2 * critic  # pi, Q forward; dQ/da (1x), the actor's bwd (2x)
+    def fwd(sizes):
+        return sum(2 * a * b for a, b in pairs(sizes))
+
+    def dx(sizes):  # input gradients of every layer but the first
+        return sum(2 * a * b for a, b in pairs(sizes)[1:])
+
+    a_sizes, c_sizes = (obs, *shape.hidden, action), (obs + action, *shape.hidden, 1)
+    actor, critic = fwd(a_sizes), fwd(c_sizes)
+    critic_step = actor + critic + critic + critic + dx(c_sizes)
+    dq_da = dx(c_sizes) + 2 * action * shape.hidden[0]
+    actor_step = actor + critic + dq_da + actor + dx(a_sizes)
     return float(shape.batch * (critic_step + actor_step))

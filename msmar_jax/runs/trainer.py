@@ -136,6 +136,8 @@ class Trainer:
 
     def _evaluate(self, state: dict, extra: dict) -> dict:
         params = self.final_params(state)
+        if self.runs.mesh is not None:  # evaluated on one device, as an unsharded run is
+            params = jax.device_get(params)
         extra["evaluation"] = evaluate.evaluate_run(self.method, self.cfg, params, self.runs)
         row = {"stage": plan.EVALUATE, "learn": False, "level": None, "chunk": 0, "env_steps": 0}
         for m in extra["evaluation"]["methods"]:
