@@ -1,7 +1,7 @@
 PY := .venv/bin/python
 VENV_STAMP := .venv/.installed
 
-.PHONY: install test test-slow lint bench bench-train demo reference clean
+.PHONY: install test test-slow lint bench bench-train bench-peers bench-scaling demo reference clean
 
 $(VENV_STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -28,6 +28,16 @@ bench: $(VENV_STAMP)
 
 bench-train: $(VENV_STAMP)
 	$(PY) -m msmar_jax bench train
+
+# ours beside skrl (PyTorch) and rejax (JAX) on the same env (installs the [peers] extra:
+# torch from PyPI, ~3 GB; about 35 minutes)
+bench-peers: $(VENV_STAMP)
+	$(PY) -m pip install --quiet -e '.[peers]'
+	$(PY) -m msmar_jax bench peers
+
+# throughput vs runs (1..64, 1 and 2 host devices) and vs env batch (1..16384), with the plot
+bench-scaling: $(VENV_STAMP)
+	$(PY) -m msmar_jax bench scaling --plot runs/bench_scaling.png
 
 # The main job: a quick-profile MSMAR training + evaluation (a fresh runs/demo), then
 # the picture of one evaluation episode (runs/demo/render.png).

@@ -47,9 +47,11 @@ def chunk_function(shape: Shape, scenario: str, steps: int, axis: str, devices: 
 
         fn = run_spec.PerDevice(fn, run_spec.runs_mesh(devices))
 
-    def init(keys):  # every leaf its own buffer (the chunk donates the runner)
+    def init(keys):  # the learner's target params start as the params: own buffers for
+        # them (the chunk donates the runner); the replay is not copied (a second copy
+        # of 16 runs' replays at 182 features is 4.7 GB)
         runner = jax.vmap(lambda k: rollout.init_runner(k, env, cfg, env.params))(keys)
-        return jax.tree.map(jnp.copy, runner)
+        return runner.replace(learner=jax.tree.map(jnp.copy, runner.learner))
 
     return fn, init, ddpg.Hyper.make(), env.params
 
