@@ -73,7 +73,8 @@ def worker(cell: dict) -> dict:
         from msmar_jax.peers import ours, rejax_ddpg, shapes, skrl_ddpg
 
         shape = shapes.SHAPES[cell["shape"]]
-        steps = QUICK_STEPS if cell.get("quick") else STEPS[(cell["shape"], min(cell["runs"], 16))]
+        many = 1 if cell["runs"] == 1 else 16
+        steps = QUICK_STEPS if cell.get("quick") else STEPS[(cell["shape"], many)]
         runs, sc, dev = cell["runs"], cell["scenario"], cell["devices"]
         fill = -(-shape.batch // shape.envs)  # vector steps until the replay holds a batch
         if cell["peer"] == "ours":

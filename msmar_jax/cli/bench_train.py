@@ -117,7 +117,8 @@ def worker(stage: str, seeds: int, chunks: int, axis: str = "vmap", devices: int
     t = time.perf_counter()
     compiled = fn.lower(runner, *args).compile()
     compile_s = time.perf_counter() - t
-    temp = compiled.memory_analysis().temp_size_in_bytes
+    per_device = getattr(compiled, "compiled", None) or [compiled]  # PerDevice: one each
+    temp = sum(c.memory_analysis().temp_size_in_bytes for c in per_device)
     runner, m = compiled(runner, *args)
     jax.block_until_ready(m)
     before = int(runner.learner.updates.sum())
