@@ -142,6 +142,16 @@ def test_finished_run_has_every_file(finished):
     assert {"task", "stage", "env_steps", "success"} <= set(header)
 
 
+def _assert_same_run(out, finished):
+    """Bitwise the same metrics rows (timing aside), evaluation.json and params."""
+    assert _rows(out) == _rows(finished)
+    assert (out / "evaluation.json").read_text() == (finished / "evaluation.json").read_text()
+    _, a = run_io.load_run(finished)
+    _, b = run_io.load_run(out)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_resume_after_sigkill_is_bitwise_equal(work, finished):
     out = work[0] / "killed"
     proc = _train(work, out)
@@ -157,12 +167,7 @@ def test_resume_after_sigkill_is_bitwise_equal(work, finished):
     _, stderr = resumed.communicate(timeout=600)
     assert resumed.returncode == 0, stderr
 
-    assert _rows(out) == _rows(finished)
-    assert (out / "evaluation.json").read_text() == (finished / "evaluation.json").read_text()
-    _, a = run_io.load_run(finished)
-    _, b = run_io.load_run(out)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_same_run(out, finished)
 
 
 @pytest.mark.slow  # a second tiny run on 2 host devices (about 4 minutes); make test-slow
@@ -175,12 +180,7 @@ def test_devices_2_is_bitwise_one_device(work, finished):
     proc = _train((root, env), out, "--devices", "2")
     _, stderr = proc.communicate(timeout=900)
     assert proc.returncode == 0, stderr
-    assert _rows(out) == _rows(finished)
-    assert (out / "evaluation.json").read_text() == (finished / "evaluation.json").read_text()
-    _, a = run_io.load_run(finished)
-    _, b = run_io.load_run(out)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_same_run(out, finished)
 
 
 def test_devices_must_divide_the_seeds(work, capsys):
