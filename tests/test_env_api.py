@@ -169,14 +169,20 @@ def test_batch_auto_reset_is_bitwise_the_per_env_auto_reset(slots):
     """Fresh starts built only for the finished envs (`slots` at most per step; the
     truncation step, where every env finishes at once, takes the reset-all path) give
     bitwise the states, observations, rewards and metrics of vmapping auto_reset_step."""
-    env = envs.make("spheres", evader="straight", max_obstacles=16, n_obstacles=8, max_steps=6)
+    env = envs.make("spheres", evader="straight", max_obstacles=16, n_obstacles=8, max_steps=40)
     b = 64
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(4), b))
+    t = jnp.asarray(np.random.default_rng(0).integers(0, 40, b), jnp.int32)  # spread ends
+    state = state.replace(pipeline_state=state.pipeline_state.replace(t=t))
     per_env = jax.jit(jax.vmap(lambda s, a: envs.auto_reset_step(env, s, a)))
     batch = jax.jit(lambda s, a: envs.batch_auto_reset_step(env, s, a, slots=slots))
     a_state, b_state = state, state
     finished = []
     for k in range(14):
+        if k == 10:  # every env truncates at once on this step: the reset-all path
+            last = jnp.full((b,), 39, jnp.int32)
+            a_state, b_state = (s.replace(pipeline_state=s.pipeline_state.replace(t=last))
+                                for s in (a_state, b_state))  # fmt: skip
         action = jax.random.uniform(jax.random.PRNGKey(k), (b, 3), minval=-1.0, maxval=1.0)
         a_state, a_step = per_env(a_state, action)
         b_state, b_step = batch(b_state, action)

@@ -281,5 +281,8 @@ class Trainer:
             return {"results": results, "summaries": summaries, "rows": log.rows}
         result = {**extra["evaluation"], **summaries}
         run_io.write_json_atomic(self.run_dir / "evaluation.json", result)
-        run_io.save_params(self.run_dir, self.final_params(state))
+        params = self.final_params(state)
+        if self.runs.mesh is not None:  # params/ as one device writes them: loadable anywhere
+            params = jax.device_get(params)
+        run_io.save_params(self.run_dir, params)
         return result
