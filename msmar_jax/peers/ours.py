@@ -36,10 +36,11 @@ def chunk_function(shape: Shape, scenario: str, steps: int, axis: str, devices: 
     env = make_env(scenario)
     cfg = ddpg_config(shape, env.config.max_obstacles)
     spec = rollout.Step(env, cfg, True, pursuit.act, pursuit.make_transition,
-                        pursuit.learner_hyper, options=(cfg.actor(), None))  # fmt: skip
+                        pursuit.learner_hyper, options=pursuit.Options(cfg.actor()))  # fmt: skip
 
     def one(runner, hyper, env_params):
-        return rollout.chunk(spec, steps, runner, {}, {"pursuit": hyper}, env_params)
+        stage = {"pursuit": pursuit.PursuitHyper(hyper)}  # the spec's loss: no bc term
+        return rollout.chunk(spec, steps, runner, {}, stage, env_params)
 
     fn = jax.jit(over_runs(one, (0, 0, None), axis), donate_argnums=0)
     if devices > 1:

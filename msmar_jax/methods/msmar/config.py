@@ -42,7 +42,8 @@ class PipelineConfig:
     stage-3 warm-up with the look-ahead shield's (`recovery_demo="shield"`, look-ahead
     `demo_horizon` steps); the spec's uniform random warm-up is `"random"`. The recovery
     actor's loss adds a behaviour-cloning term toward that shield's action at each
-    stored state (`recovery.bc_weight`; 0 is the spec's DDPG loss). The shield needs the
+    stored state (`recovery.bc_weight`; 0 is the spec's DDPG loss), and the pursuit
+    actor's toward the lead pursuit's (`pursuit_bc_weight`; 0 is the spec's). The shield needs the
     game state, so it is queried in training only; the learned actor acts alone at test
     time. Both scripted pursuers are also the references the learned policies are
     compared with.
@@ -66,6 +67,9 @@ class PipelineConfig:
     pursuit_warmup_chunks: int = 3
     pursuit_demo: str = "lead"  # warm-up actions: scripted lead pursuit + noise, or "random"
     pursuit_chunks: int = 130
+    # Departure from DESIGN.md §3.5 when > 0: the stage-1 actor loss adds a
+    # behaviour-cloning term toward the scripted lead pursuit (see `pursuit`); 0: the spec's
+    pursuit_bc_weight: float = 0.4
     train_scenario: str = "mixed"
     levels: tuple[int, ...] = (0, 1, 2, 3)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=15)
@@ -100,6 +104,7 @@ class PipelineConfig:
         checks.int_in(self, 1, checks.CHUNKS, "pursuit_warmup_chunks", "recovery_warmup_chunks")
         checks.int_in(self, 0, checks.CHUNKS, "pursuit_chunks", "recovery_chunks_per_level")
         checks.int_in(self, 1, checks.ENVS, "eval_episodes")
+        checks.in_range(self, "pursuit_bc_weight", 0.0, 1e3)
         checks.int_in(self, 1, checks.HORIZON, "demo_horizon")
         checks.one_of(self, "pursuit_evader", envs.EVADERS)
         checks.one_of(self, "eval_evader", envs.EVADERS)

@@ -1,37 +1,79 @@
 """Stage 1 of MSMAR: the DDPG pursuit policy in the obstacle-free `pursuit` scenario
-(DESIGN.md §3.5), chunks of the generic rollout (`core.rollout`)."""
+(DESIGN.md §3.5), chunks of the generic rollout (`core.rollout`).
+
+Departure from DESIGN.md §3.5 when `pursuit_bc_weight` > 0 (the default): the actor loss
+adds TD3+BC's behaviour-cloning term toward the scripted lead pursuit's action at each
+stored state (`ddpg.actor_loss`), so that no seed's policy drifts into a pursuit that
+never catches the evader; 0 is the spec's DDPG loss. The demonstrator is queried in
+training only; the learned actor acts alone at test time."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
 
+import jax
+import jax.numpy as jnp
+from flax import struct
+
 from envs import reference
 from msmar_jax.core import ddpg, rollout
 from msmar_jax.methods.base import Block
 
 
+@struct.dataclass
+class PursuitHyper:
+    """Stage 1's traced values: its DDPG learner's and the behaviour-cloning weight (None
+    where no demonstrator's actions are stored: the term does not exist)."""
+
+    ddpg: ddpg.Hyper
+    bc_weight: jax.Array | None = None
+
+    @staticmethod
+    def of(cfg) -> PursuitHyper:
+        return PursuitHyper(cfg.pursuit_hyper.make(), jnp.float32(cfg.pursuit_bc_weight))
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """Static parts of a stage-1 step: the actor network, the warm-up demonstrator and
+    the demonstrator whose actions the bc term clones (None when unused)."""
+
+    actor: object
+    demo: object = None
+    bc: object = None
+
+
 def act(spec: rollout.Step, runner: rollout.Runner, frozen, hyper, env_params, key):
     """Learning: the actor's action with exploration noise; warm-up: the demonstrator's
     (scripted lead pursuit) or uniform random actions."""
-    h = hyper["pursuit"]
+    h = hyper["pursuit"].ddpg
     if spec.learn:
-        actor, _ = spec.options
-        action = actor.apply(runner.learner.actor_params, runner.env_state.obs)
+        action = spec.options.actor.apply(runner.learner.actor_params, runner.env_state.obs)
         action = ddpg.explore(key, action, h.noise_std)
     else:
-        _, demo = spec.options
         action = rollout.warmup_actions(spec.env, env_params, runner.env_state, key,
-                                        h.noise_std, demo)  # fmt: skip
+                                        h.noise_std, spec.options.demo)  # fmt: skip
     return action, None, {}
 
 
+def demo_actions(spec: rollout.Step, env_params, state):
+    """The bc demonstrator's actions [E, 3] at the envs' states (None without bc)."""
+    if spec.options.bc is None:
+        return None
+    return jax.vmap(functools.partial(spec.options.bc, spec.env.config, env_params))(
+        state.pipeline_state
+    )
+
+
 def make_transition(spec, hyper, env_params, state, action, stepped):
-    return rollout.transition(state.obs, action, stepped)
+    t = rollout.transition(state.obs, action, stepped)
+    return t.replace(demo_action=demo_actions(spec, env_params, state))
 
 
 def learner_hyper(hyper):
-    return hyper["pursuit"], None
+    h = hyper["pursuit"]
+    return h.ddpg, h.bc_weight
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,26 +84,36 @@ class PursuitStage(rollout.DDPGStage):
     stream: int = 1
     keys: tuple[str, ...] = (
         "seeds", "runs_axis", "chunk_steps", "pursuit_evader", "pursuit", "pursuit_hyper",
-        "pursuit_warmup_chunks", "pursuit_demo", "pursuit_chunks",
+        "pursuit_warmup_chunks", "pursuit_demo", "pursuit_chunks", "pursuit_bc_weight",
     )  # fmt: skip
     reads: tuple[str, ...] = ()
     summary_key: str | None = None
-    traced: tuple[str, ...] = ("pursuit_hyper",)
+    traced: tuple[str, ...] = ("pursuit_hyper", "pursuit_bc_weight")
+
+    def static(self, cfg) -> tuple:
+        """Whether the behaviour-cloning term exists is static (its weight is traced)."""
+        return (("pursuit_uses_bc", cfg.pursuit_bc_weight > 0.0),)
 
     def blocks(self, cfg) -> list[Block]:
         return [Block(False, cfg.pursuit_warmup_chunks), Block(True, cfg.pursuit_chunks)]
 
-    def hyper(self, cfg) -> ddpg.Hyper:
-        return cfg.pursuit_hyper.make()
+    def hyper(self, cfg) -> PursuitHyper:
+        return PursuitHyper.of(cfg)
 
     def init(self, cfg, key, hyper) -> rollout.Runner:
         env = cfg.pursuit_env()
-        return rollout.init_runner(key, env, cfg.pursuit, env.params)
+        init = None
+        if cfg.pursuit_bc_weight > 0.0:  # the replay stores the demonstrator's actions
+            def init(state, action, stepped):
+                t = rollout.transition(state.obs, action, stepped)
+                return t.replace(demo_action=jnp.zeros((3,)))
+        return rollout.init_runner(key, env, cfg.pursuit, env.params, init)
 
     def chunk(self, cfg, learn: bool):
         demo = reference.lead_pursuit if cfg.pursuit_demo == "lead" else None
+        bc = reference.lead_pursuit if cfg.pursuit_bc_weight > 0.0 else None
         spec = rollout.Step(cfg.pursuit_env(), cfg.pursuit, learn, act, make_transition,
-                            learner_hyper, options=(cfg.pursuit.actor(), demo))  # fmt: skip
+                            learner_hyper, options=Options(cfg.pursuit.actor(), demo, bc))  # fmt: skip
         return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
 
     def env_params(self, cfg, level):
