@@ -443,3 +443,20 @@ def test_too_few_obstacle_slots_are_refused_when_the_config_is_read(slots, level
         config.load(TOML, None, sets)
     assert needle in str(err.value) and "\n" not in str(err.value)
     config.load(TOML, None, [s.replace(f"={slots}", "=12") for s in sets])  # enough: fine
+
+
+def test_shared_stages_are_bounded_by_the_donor_methods_stages():
+    """--from a pursuit_only run (one stage) gives an MSMAR run its stage 1 only, even
+    where the configs agree on the discriminator's keys too; an MSMAR donor gives stages
+    1-2; a differing stage-1 key gives nothing; never the receiver's last stage."""
+    from msmar_jax import methods
+    from msmar_jax.runs import plan
+
+    msmar, only = methods.get("msmar"), methods.get("pursuit_only")
+    assert [s.name for s in only.stages] == ["pursuit"]
+    assert plan.shared_stages(msmar, [], only) == 1
+    assert plan.shared_stages(msmar, [], msmar) == 2
+    assert plan.shared_stages(msmar, [], methods.get("msmar_spec")) == 2
+    assert plan.shared_stages(msmar, ["disc.lr"], msmar) == 1
+    assert plan.shared_stages(msmar, ["pursuit_bc_weight"], msmar) == 0
+    assert plan.shared_stages(only, [], msmar) == 0

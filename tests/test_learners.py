@@ -110,7 +110,7 @@ TINY = ddpg.DDPGConfig(
 def tiny_chunk():
     env = envs.make("pursuit", evader="straight", max_obstacles=0)
     step = rollout.Step(env, TINY, True, pursuit.act, pursuit.make_transition,
-                        pursuit.learner_hyper, options=(TINY.actor(), None))  # fmt: skip
+                        pursuit.learner_hyper, options=pursuit.Options(TINY.actor()))  # fmt: skip
 
     def six_steps(runner, frozen, hyper, params):
         return rollout.chunk(step, 6, runner, frozen, hyper, params)
@@ -124,7 +124,7 @@ def tiny_chunk():
 def test_chunk_traces_once_and_is_deterministic(tiny_chunk):
     env, fn, init = tiny_chunk
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1), jax.random.PRNGKey(0)])
-    hyper = {"pursuit": ddpg.Hyper.make().stack(3)}
+    hyper = {"pursuit": pursuit.PursuitHyper(ddpg.Hyper.make().stack(3))}
     runner = init(keys)
     runner, _ = fn(runner, {}, hyper, env.params)
     runner, _ = fn(runner, {}, hyper, env.params)  # a second call must not retrace

@@ -283,3 +283,54 @@ def test_load_policy_matches_the_evaluation_policy(saved):
     seed0 = jax.tree.map(lambda a: a[0], params)
     other, _ = switch.combined(cfg, seed0, METHOD.hyper(cfg), obs, g)
     assert not np.allclose(np.asarray(other), got)  # seed 1's params, not seed 0's
+
+
+# ------------------------------------------- stage 1's behaviour cloning (lead pursuit)
+
+
+def _stage1(bc_weight: float):
+    """The tiny config's stage 1 with `pursuit_bc_weight`: (cfg, stage, hyper, runner,
+    env params, jitted warm-up chunk, jitted learning chunk), chunks of 3 steps."""
+    cfg = config.resolve(tomllib.loads(TINY), "tiny", None,
+                         [*SMALLER, f"pursuit_bc_weight={bc_weight!r}"])  # fmt: skip
+    stage, hyper = METHOD.stage("pursuit"), METHOD.hyper(cfg)
+    runner = jax.jit(functools.partial(stage.init, cfg))(jax.random.PRNGKey(4), hyper)
+    warm, learn = jax.jit(stage.chunk(cfg, False)), jax.jit(stage.chunk(cfg, True))
+    return cfg, stage, hyper, runner, stage.env_params(cfg, None), warm, learn
+
+
+def test_stage1_bc_stores_the_lead_pursuit_action_of_each_stored_state():
+    """With pursuit_bc_weight > 0 each stage-1 replay item carries the scripted lead
+    pursuit's action at the item's own state (computed here from the game state before
+    the step, not from the step's result); with 0 (the spec's loss) no demonstrator
+    actions are stored."""
+    from envs import reference
+
+    cfg, _, hyper, runner, params, warm, _ = _stage1(0.4)
+    env, before = cfg.pursuit_env(), runner.env_state
+    lead = jax.vmap(functools.partial(reference.lead_pursuit, env.config, params))(
+        before.pipeline_state
+    )
+    after, _ = warm(runner, {}, hyper, params)
+    e = cfg.pursuit.envs_per_seed
+    np.testing.assert_array_equal(np.asarray(after.buffer.items.obs[:e]), np.asarray(before.obs))
+    # (to 1 ulp: the jitted chunk fuses the lead pursuit's arithmetic differently)
+    np.testing.assert_allclose(np.asarray(after.buffer.items.demo_action[:e]),
+                               np.asarray(lead), rtol=1e-6, atol=1e-6)  # fmt: skip
+    stepped = after.buffer.items.demo_action[e : 2 * e]  # the next step's states differ
+    assert float(jnp.max(jnp.abs(stepped - lead))) > 1e-3
+    assert _stage1(0.0)[3].buffer.items.demo_action is None
+
+
+def test_stage1_bc_weight_is_traced_into_the_update():
+    """One compiled learning chunk, two traced bc weights: different actors (the weight
+    reaches the actor loss), the same critic after the first update's critic step."""
+    cfg, _, hyper, runner, params, warm, learn = _stage1(0.4)
+    runner, _ = warm(runner, {}, hyper, params)
+    other = {**hyper, "pursuit": hyper["pursuit"].replace(bc_weight=jnp.float32(4.0))}
+    a, m_a = learn(runner, {}, hyper, params)
+    b, m_b = learn(runner, {}, other, params)
+    assert learn._cache_size() == 1
+    leaves = zip(jax.tree.leaves(a.learner.actor_params), jax.tree.leaves(b.learner.actor_params))
+    assert any(not np.array_equal(x, y) for x, y in leaves)
+    assert float(m_a["bc_loss"]) > 0.0 and np.isfinite(float(m_b["bc_loss"]))

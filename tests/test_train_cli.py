@@ -35,6 +35,7 @@ recovery_chunks_per_level = 2
 demo_horizon = 2
 eval_episodes = 4
 eval_pursuit_evaders = ["straight"]
+pursuit_bc_weight = 0.0  # the recorded fixtures' stage 1 (the spec's loss); bc: test_learners
 
 [pursuit]
 actor_hidden = [16]

@@ -45,15 +45,21 @@ def state_keys(method, tasks: list[Task], done: int) -> tuple[str, ...]:
     return tuple(keys)
 
 
-def shared_stages(method, differ: list[str]) -> int:
+def shared_stages(method, differ: list[str], donor=None) -> int:
     """How many leading stages a run may take from another whose config differs in the
     dotted keys `differ`: those before the first stage that depends on one of them, and
-    never the last stage (a run started from another trains at least that one)."""
+    never the last stage (a run started from another trains at least that one). `donor`:
+    the other run's method, whose leading stages bound it (a pursuit_only run gives stage
+    1 only)."""
     tops = {k.split(".")[0] for k in differ}
-    for i, stage in enumerate(method.stages[:-1]):
+    stages = method.stages[:-1]
+    if donor is not None:
+        same = [a.name == b.name for a, b in zip(stages, donor.stages, strict=False)]
+        stages = stages[: same.index(False) if False in same else len(same)]
+    for i, stage in enumerate(stages):
         if tops & set(stage.keys):
             return i
-    return len(method.stages) - 1
+    return len(stages)
 
 
 def stage_end(tasks: list[Task], name: str) -> int:

@@ -182,7 +182,7 @@ class Trainer:
         source = pathlib.Path(source).resolve()
         other = run_io.load_config(source)
         differ = config.diff(other, self.cfg)
-        shared = plan.shared_stages(self.method, differ)
+        shared = plan.shared_stages(self.method, differ, methods.get(other.method))
         if shared == 0:
             first = self.method.stages[0]
             keys = [k for k in differ if k.split(".")[0] in first.keys]

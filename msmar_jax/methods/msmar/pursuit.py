@@ -104,9 +104,11 @@ class PursuitStage(rollout.DDPGStage):
         env = cfg.pursuit_env()
         init = None
         if cfg.pursuit_bc_weight > 0.0:  # the replay stores the demonstrator's actions
+
             def init(state, action, stepped):
                 t = rollout.transition(state.obs, action, stepped)
                 return t.replace(demo_action=jnp.zeros((3,)))
+
         return rollout.init_runner(key, env, cfg.pursuit, env.params, init)
 
     def chunk(self, cfg, learn: bool):
