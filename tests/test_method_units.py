@@ -331,6 +331,7 @@ def test_stage1_bc_weight_is_traced_into_the_update():
     a, m_a = learn(runner, {}, hyper, params)
     b, m_b = learn(runner, {}, other, params)
     assert learn._cache_size() == 1
-    leaves = zip(jax.tree.leaves(a.learner.actor_params), jax.tree.leaves(b.learner.actor_params))
+    a_b = (jax.tree.leaves(a.learner.actor_params), jax.tree.leaves(b.learner.actor_params))
+    leaves = zip(*a_b, strict=True)
     assert any(not np.array_equal(x, y) for x, y in leaves)
     assert float(m_a["bc_loss"]) > 0.0 and np.isfinite(float(m_b["bc_loss"]))

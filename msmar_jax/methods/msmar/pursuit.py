@@ -114,8 +114,9 @@ class PursuitStage(rollout.DDPGStage):
     def chunk(self, cfg, learn: bool):
         demo = reference.lead_pursuit if cfg.pursuit_demo == "lead" else None
         bc = reference.lead_pursuit if cfg.pursuit_bc_weight > 0.0 else None
+        options = Options(cfg.pursuit.actor(), demo, bc)
         spec = rollout.Step(cfg.pursuit_env(), cfg.pursuit, learn, act, make_transition,
-                            learner_hyper, options=Options(cfg.pursuit.actor(), demo, bc))  # fmt: skip
+                            learner_hyper, options=options)  # fmt: skip
         return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
 
     def env_params(self, cfg, level):
