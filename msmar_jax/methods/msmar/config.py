@@ -66,7 +66,7 @@ class PipelineConfig:
     pursuit_hyper: ddpg.HyperConfig = ddpg.HyperConfig()
     pursuit_warmup_chunks: int = 3
     pursuit_demo: str = "lead"  # warm-up actions: scripted lead pursuit + noise, or "random"
-    pursuit_chunks: int = 130
+    pursuit_chunks: int = 60
     # Departure from DESIGN.md §3.5 when > 0: the stage-1 actor loss adds a
     # behaviour-cloning term toward the scripted lead pursuit (see `pursuit`); 0: the spec's
     pursuit_bc_weight: float = 0.4
