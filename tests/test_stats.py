@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
+from msmar_jax.core import stats
 from msmar_jax.core.stats import mean_ci, paired_difference, success_time_summary
 
 
@@ -173,3 +174,82 @@ def test_table_names_a_columns_own_interval_where_columns_differ():
     assert "Student t over 2 seeds with a success: success_time_s (pursuit_only)" in notes
     assert "one seed with a success: its value, no interval: success_time_s (msmar)" in notes
     assert "percentile bootstrap over 2 seeds: safe_rate, recovery_fraction" in notes
+
+
+# ------------------------------------------- paired difference over episodes (seeds < 5)
+
+
+def _brute_stratified(a, b, resamples=20_000, seed=1):
+    """An independent stratified bootstrap: resample episode indices within each seed
+    (the same indices for both sides), the mean over seeds of the mean differences."""
+    rng = np.random.default_rng(seed)
+    total = np.zeros(resamples)
+    for x, y in zip(a, b, strict=True):
+        idx = rng.integers(0, len(x), (resamples, len(x)))
+        total += (np.asarray(x, float)[idx] - np.asarray(y, float)[idx]).mean(axis=1)
+    return np.quantile(total / len(a), [0.025, 0.975])
+
+
+def test_paired_episode_ci_matches_an_index_bootstrap_and_the_normal_approximation():
+    rng = np.random.default_rng(0)
+    a = [rng.random(300) < 0.7, rng.random(200) < 0.5]
+    b = [(x & (rng.random(x.size) < 0.6)) | (rng.random(x.size) < 0.1) for x in a]
+    got = stats.paired_episode_ci(a, b)
+    d = [np.asarray(x, float) - np.asarray(y, float) for x, y in zip(a, b, strict=True)]
+    assert got["mean"] == pytest.approx(np.mean([x.mean() for x in d]))
+    np.testing.assert_allclose(got["ci95"], _brute_stratified(a, b), atol=0.006)
+    sd = np.sqrt(sum(x.var() / x.size for x in d)) / len(d)
+    np.testing.assert_allclose(got["ci95"], [got["mean"] - 1.96 * sd, got["mean"] + 1.96 * sd],
+                               atol=0.01)  # fmt: skip
+    assert "stratified by seed (2 seeds)" in got["interval"] and "500 episodes" in got["interval"]
+
+
+def test_paired_episode_ci_keeps_the_pairing_and_stays_in_range():
+    """Two policies that differ on 5 of 200 episodes per seed: a narrow interval above
+    0 (an unpaired view of two ~0.5 rates would span about +-0.1); identical sides give
+    exactly 0; a side that always wins gives exactly +1."""
+    rng = np.random.default_rng(3)
+    b = [rng.random(200) < 0.5 for _ in range(2)]
+    a = [x.copy() for x in b]
+    for x in a:
+        x[np.flatnonzero(~x)[:5]] = True
+    got = stats.paired_episode_ci(a, b)
+    assert got["mean"] == pytest.approx(0.025)
+    assert 0.0 <= got["ci95"][0] < 0.025 < got["ci95"][1] < 0.05
+    same = stats.paired_episode_ci(b, b)
+    assert same["mean"] == 0.0 and same["ci95"] == [0.0, 0.0]
+    ones, zeros = [np.ones(10, bool)], [np.zeros(10, bool)]
+    assert stats.paired_episode_ci(ones, zeros)["ci95"] == [1.0, 1.0]
+    assert stats.paired_episode_ci(zeros, ones)["ci95"] == [-1.0, -1.0]
+
+
+def test_paired_episode_ci_refuses_unpaired_input():
+    with pytest.raises(ValueError, match="same seeds"):
+        stats.paired_episode_ci([np.ones(3)], [np.ones(3), np.ones(3)])
+    with pytest.raises(ValueError, match="seed 0: paired episodes need equal"):
+        stats.paired_episode_ci([np.ones(3)], [np.ones(4)])
+    with pytest.raises(ValueError, match="0 or 1"):
+        stats.paired_episode_ci([np.full(3, 2)], [np.ones(3)])
+
+
+def test_evaluate_paired_uses_episodes_below_five_seeds_and_seeds_from_five():
+    from msmar_jax.runs import evaluate
+
+    rng = np.random.default_rng(5)
+
+    def side(p, seeds):
+        outs = [{m: rng.random(64) < p for m in evaluate.EPISODE_RATES} for _ in range(seeds)]
+        aggs = [{**{m: float(o[m].mean()) for m in evaluate.EPISODE_RATES},
+                 "safe_rate": 0.9, "recovery_fraction": 0.1} for o in outs]  # fmt: skip
+        return aggs, outs
+
+    (a2, oa2), (b2, ob2) = side(0.7, 2), side(0.4, 2)
+    few = evaluate.paired(a2, b2, oa2, ob2)
+    want = stats.paired_episode_ci([o["success_rate"] for o in oa2],
+                                   [o["success_rate"] for o in ob2])  # fmt: skip
+    assert few["success_rate"] == want
+    assert few["safe_rate"]["interval"].startswith("paired Student t over 2 seeds")
+    assert evaluate.paired(a2, b2)["success_rate"]["interval"].startswith("paired Student t")
+    (a5, oa5), (b5, ob5) = side(0.7, 5), side(0.4, 5)
+    many = evaluate.paired(a5, b5, oa5, ob5)
+    assert many["success_rate"]["interval"] == "paired percentile bootstrap over 5 seeds"

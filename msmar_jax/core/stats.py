@@ -5,7 +5,9 @@ confidence intervals over training seeds (one value per seed): mean +-
 t_{(1+level)/2, S-1} * sd / sqrt(S), sd with ddof=1. Rates use `rate_ci` instead (an
 interval inside [0, 1]: a percentile bootstrap over seeds from BOOTSTRAP_MIN_SEEDS
 seeds on, else Wilson over the pooled episodes), and paired differences `paired_ci`
-(bootstrap over the seeds' differences, or t below BOOTSTRAP_MIN_SEEDS).
+(bootstrap over the seeds' differences, or t below BOOTSTRAP_MIN_SEEDS), or, for episode
+rates where both sides played the same episodes, `paired_episode_ci` (a bootstrap over
+episodes stratified by seed: the interval of these trained policies, like Wilson's).
 
 Non-finite values, explicitly:
 - NaN: `nan_policy="raise"` (default) raises ValueError; `"omit"` drops NaNs
@@ -30,6 +32,7 @@ __all__ = [
     "RateCI",
     "bootstrap_ci",
     "paired_ci",
+    "paired_episode_ci",
     "rate_ci",
     "wilson_ci",
     "SuccessTimeSummary",
@@ -261,3 +264,42 @@ def paired_ci(a, b, level: float = 0.95, *, rates: bool = False) -> dict:
     if dropped:
         how += f" ({dropped} of {a_arr.size} seeds dropped: non-finite)"
     return {"mean": float(diff.mean()), "ci95": [float(lo), float(hi)], "interval": how}
+
+
+def paired_episode_ci(a, b, level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES,
+                      seed: int = 0) -> dict:  # fmt: skip
+    """Paired difference of an episode rate, a - b: a[s], b[s] are seed s's per-episode
+    outcomes (0/1, the same episode keys on both sides, in the same order). The mean
+    over seeds of each seed's mean difference, with the percentile interval of the
+    bootstrap stratified by seed (rliable's StratifiedBootstrap with seeds as tasks and
+    episodes as runs): each resample draws every seed's episodes with replacement, the
+    SAME episodes for both sides, so the pairing is kept. Drawn exactly as counts: a
+    seed's resampled difference is (n+ - n-) / N with (n+, n-, n0) multinomial over its
+    episodes that a won, lost and tied. The interval lies in [-1, 1]. Like the Wilson
+    interval of pooled episodes, it is the interval of these trained policies (episode
+    noise), not of the training procedure (seed spread)."""
+    _check_level(level)
+    if len(a) != len(b) or len(a) == 0:
+        raise ValueError(
+            f"paired episodes need the same seeds on both sides, got {len(a)}, {len(b)}"
+        )
+    rng = np.random.default_rng(seed)
+    means, total = [], np.zeros(resamples)
+    for s, (x, y) in enumerate(zip(a, b, strict=True)):
+        x, y = np.asarray(x, np.int64), np.asarray(y, np.int64)
+        if x.shape != y.shape or x.ndim != 1 or x.size == 0:
+            raise ValueError(
+                f"seed {s}: paired episodes need equal 1-D shapes, got {x.shape}, {y.shape}"
+            )
+        if np.any((x != 0) & (x != 1)) or np.any((y != 0) & (y != 1)):
+            raise ValueError(f"seed {s}: episode outcomes must be 0 or 1")
+        d = x - y
+        p = np.array([np.mean(d == 1), np.mean(d == -1), np.mean(d == 0)])
+        counts = rng.multinomial(d.size, p / p.sum(), size=resamples)
+        total += (counts[:, 0] - counts[:, 1]) / d.size
+        means.append(float(d.mean()))
+    total /= len(a)
+    lo, hi = np.quantile(total, [0.5 - level / 2.0, 0.5 + level / 2.0])
+    n = sum(len(x) for x in a)
+    how = f"paired bootstrap over {n} episodes stratified by seed ({len(a)} seeds)"
+    return {"mean": float(np.mean(means)), "ci95": [float(lo), float(hi)], "interval": how}

@@ -119,6 +119,14 @@ def seed_aggregates(ep: Episodes, dt: float) -> dict[str, float]:
 EPISODE_RATES = ("success_rate", "zero_danger_rate", "crash_rate", "reach_avoid_rate")
 
 
+def seed_outcomes(ep: Episodes) -> dict[str, np.ndarray]:
+    """One seed's per-episode outcomes [E] (bool) behind each episode rate, in episode
+    (key) order: what a paired interval over episodes resamples."""
+    ep = jax.tree.map(np.asarray, ep)
+    return {"success_rate": ep.success, "zero_danger_rate": ep.danger_steps == 0,
+            "crash_rate": ep.crash, "reach_avoid_rate": ep.reach_avoid}  # fmt: skip
+
+
 def summarise(per_seed: list[dict[str, float]], episodes: int | None = None) -> dict[str, dict]:
     """{metric: {mean, ci95, interval}} over the seeds' aggregates. Rates keep their
     interval inside [0, 1] (`stats.rate_ci`: a percentile bootstrap over seeds from
@@ -146,15 +154,27 @@ def summarise(per_seed: list[dict[str, float]], episodes: int | None = None) -> 
     return out
 
 
-def paired(per_seed_a: list[dict], per_seed_b: list[dict]) -> dict[str, dict]:
+def paired(per_seed_a: list[dict], per_seed_b: list[dict], outcomes_a: list[dict] | None = None,
+           outcomes_b: list[dict] | None = None) -> dict[str, dict]:  # fmt: skip
     """Paired differences a - b (by seed) of each metric except time, with 95% intervals
     (`stats.paired_ci`: a bootstrap over the seeds' differences, or t below
-    stats.BOOTSTRAP_MIN_SEEDS seeds, cut to [-1, 1])."""
-    return {
-        name: stats.paired_ci([s[name] for s in per_seed_a], [s[name] for s in per_seed_b],
-                              rates=True)
-        for name in METRICS if name != "success_time_s"
-    }  # fmt: skip
+    stats.BOOTSTRAP_MIN_SEEDS seeds, cut to [-1, 1]). Below BOOTSTRAP_MIN_SEEDS seeds,
+    given both sides' per-episode outcomes (`seed_outcomes`, the same keys), the episode
+    rates get the paired bootstrap over episodes stratified by seed instead
+    (`stats.paired_episode_ci`: the paired counterpart of the Wilson interval the rates
+    themselves get there)."""
+    few = len(per_seed_a) < stats.BOOTSTRAP_MIN_SEEDS
+    out = {}
+    for name in METRICS:
+        if name == "success_time_s":
+            continue
+        if few and outcomes_a is not None and outcomes_b is not None and name in EPISODE_RATES:
+            out[name] = stats.paired_episode_ci([o[name] for o in outcomes_a],
+                                                [o[name] for o in outcomes_b])  # fmt: skip
+            continue
+        out[name] = stats.paired_ci([s[name] for s in per_seed_a],
+                                    [s[name] for s in per_seed_b], rates=True)  # fmt: skip
+    return out
 
 
 def method_record(method: str, per_seed: list[dict], episodes: int) -> dict:
@@ -305,10 +325,11 @@ def _policy_episodes(method, cfg, name: str, env, env_params, max_steps: int, pa
 def evaluate_policy(
     method, cfg, params: dict, hyper, policy: str, *, episodes: int | None = None,
     scenario: str | None = None, evader: str | None = None, stream: str = "test",
-    axis: str | None = None, level: int | None = None,
+    axis: str | None = None, level: int | None = None, outcomes: bool = False,
 ) -> list[dict]:  # fmt: skip
     """Per-run aggregates of `policy` over `episodes` held-out episodes of `stream`
-    (shared by every method and run). `params` {stage: result} and `hyper` (the traced
+    (shared by every method and run); `outcomes`: (aggregates, each run's
+    `seed_outcomes`). `params` {stage: result} and `hyper` (the traced
     values, e.g. the switch's epsilon) have a leading run axis [R]. `level`: the
     scenario at that curriculum level (envs.CURRICULUM). Episodes run in blocks of
     EVAL_BLOCK (memory), each block one compiled call for all runs."""
@@ -328,7 +349,9 @@ def evaluate_policy(
     result = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *parts)
     runs = jax.tree.leaves(needed)[0].shape[0]
     dt = float(env.params.dt)
-    return [seed_aggregates(jax.tree.map(lambda a, i=i: a[i], result), dt) for i in range(runs)]
+    each = [jax.tree.map(lambda a, i=i: a[i], result) for i in range(runs)]
+    aggregates = [seed_aggregates(ep, dt) for ep in each]
+    return (aggregates, [seed_outcomes(ep) for ep in each]) if outcomes else aggregates
 
 
 def evaluate_thresholds(method, cfg, params: dict, hyper, thresholds, **kw) -> list[list[dict]]:
@@ -362,7 +385,9 @@ def probe(method, cfg, params: dict, hyper, spec, evader: str) -> tuple[list[dic
 def evaluate_run(method, cfg, params: dict, runs) -> dict:
     """The evaluation of a trained run (evaluation.json): every policy of the method on
     the test keys, the paired difference, and the probes."""
-    per = {name: evaluate_policy(method, cfg, params, runs.hyper, name) for name in method.policies}
+    both = {name: evaluate_policy(method, cfg, params, runs.hyper, name, outcomes=True)
+            for name in method.policies}  # fmt: skip
+    per = {name: b[0] for name, b in both.items()}
     out = {
         "scenario": cfg.eval_scenario, "evader": cfg.eval_evader, "epsilon": cfg.epsilon,
         "methods": [method_record(p.record, per[name], cfg.eval_episodes)
@@ -371,7 +396,7 @@ def evaluate_run(method, cfg, params: dict, runs) -> dict:
     if method.paired is not None:
         a, b = method.paired
         name = f"{method.policies[a].record}_minus_{method.policies[b].record}"
-        out[name] = paired(per[a], per[b])
+        out[name] = paired(per[a], per[b], both[a][1], both[b][1])
     for spec in method.probes:
         entry = {}
         for evader in spec.evaders(cfg):

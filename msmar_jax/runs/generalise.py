@@ -69,13 +69,15 @@ def generalise(method, cfg, params, hyper, conditions=CONDITIONS, *, episodes=No
     for c in conditions:
         kw = {"episodes": episodes, "scenario": c.scenario, "evader": c.evader,
               "stream": stream, "level": c.level}  # fmt: skip
-        per = {p: evaluate.evaluate_policy(method, cfg, params, hyper, p, **kw)
-               for p in ("pursuit", switching)}  # fmt: skip
+        both = {p: evaluate.evaluate_policy(method, cfg, params, hyper, p, outcomes=True, **kw)
+                for p in ("pursuit", switching)}  # fmt: skip
+        per = {p: b[0] for p, b in both.items()}
         rows.append({
             "condition": c.label, "scenario": c.scenario, "evader": c.evader, "level": c.level,
             "pursuit_only": evaluate.summarise(per["pursuit"], episodes),
             "msmar": evaluate.summarise(per[switching], episodes),
-            "msmar_minus_pursuit_only": evaluate.paired(per[switching], per["pursuit"]),
+            "msmar_minus_pursuit_only": evaluate.paired(per[switching], per["pursuit"],
+                                                        both[switching][1], both["pursuit"][1]),
             "per_seed": {"pursuit_only": per["pursuit"], "msmar": per[switching]},
         })  # fmt: skip
     return {"seeds": cfg.seeds, "episodes": episodes, "stream": stream,
