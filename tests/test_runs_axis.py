@@ -77,5 +77,6 @@ def test_a_run_alone_equals_the_run_in_a_group_of_8_with_other_hyper_values():
 def test_per_run_hyper_values_are_stacked_from_the_configs():
     group = [_cfg(), _cfg(*OTHERS[0])]
     runs = spec.RunSpec.of_configs(METHOD, group, [0, 0], axis="map")
-    np.testing.assert_allclose(np.asarray(runs.hyper["pursuit"].actor_lr), [3e-4, 1e-3])
+    np.testing.assert_allclose(np.asarray(runs.hyper["pursuit"].ddpg.actor_lr), [3e-4, 1e-3])
+    np.testing.assert_array_equal(np.asarray(runs.hyper["pursuit"].bc_weight), [0.0, 0.0])
     np.testing.assert_allclose(np.asarray(runs.hyper["switch"].epsilon), [-0.1, 0.2])
