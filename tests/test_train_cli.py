@@ -153,6 +153,7 @@ def _assert_same_run(out, finished):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow  # about 160 s; make test-slow (the sweep's kill -9 test stays in make test)
 def test_resume_after_sigkill_is_bitwise_equal(work, finished):
     out = work[0] / "killed"
     proc = _train(work, out)
