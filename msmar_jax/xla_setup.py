@@ -11,9 +11,12 @@ them (docs/reliability.md). `PINNED` turns each off:
 - `--xla_cpu_max_isa=AVX2`: code for AVX2 (with FMA), whatever newer the CPU has;
 - `--xla_cpu_use_xnnpack=false` and `--xla_cpu_experimental_ynn_fusion_type=` (empty):
   dots and their fusions stay in XLA's own, ISA-pinned code;
-- `--xla_cpu_multi_thread_eigen=false`: a matmul runs on one thread, so the core count
-  does not decide how its sums are split;
-- `--xla_cpu_enable_platform_dependent_math=false`: the portable math functions.
+- `--xla_cpu_multi_thread_eigen=false`: Eigen's FFT and convolution calls run on one
+  thread (the thunk runtime's matmul ignores it: `PJRT_NPROC` below);
+- `--xla_cpu_enable_platform_dependent_math=false`: the portable math functions;
+- `PJRT_NPROC=2` (`POOL_THREADS`): XLA:CPU's thread pool has 2 threads on every machine
+  and at 1 or 2 host devices, so Eigen splits a long matmul the same way everywhere (the
+  pool would otherwise follow the cores and the devices).
 
 One more choice follows the core count and has no flag: when XLA:CPU compiles, it splits
 large loop fusions into as many parallel tasks as the compiling thread may use cores
@@ -30,10 +33,11 @@ count). Measured conditions and cost: docs/reliability.md.
 
 Two more defaults that change no number (docs/performance.md):
 
-- `MSMAR_DEVICES` host devices (a count, or `auto`: one per core the process may use;
-  default 1; it wins over a count in XLA_FLAGS, which otherwise stays): `msmar train`,
-  `sweep` and `reproduce` shard their runs over every device (`--devices` chooses), a
-  device per core, since the thread pool above has one thread;
+- `MSMAR_DEVICES` host devices (a count up to the pool's size, `max_devices`, or `auto`;
+  default one per core up to that size; it wins over a count in XLA_FLAGS, which
+  otherwise stays): `msmar train`, `sweep` and `reproduce` shard their runs over every
+  device (`--devices` chooses). Up to the pool's size the pool keeps its size, so a
+  run's numbers are the same at any of those device counts;
 - a persistent compilation cache (`MSMAR_XLA_CACHE`: a folder, default
   `$XDG_CACHE_HOME/msmar_jax/xla`; `0` for none; JAX_COMPILATION_CACHE_DIR wins), in which
   a single-device program's entry is keyed without its device (`_device_free_keys`), so
@@ -58,11 +62,14 @@ PINNED = (
     "--xla_cpu_enable_platform_dependent_math=false",
 )
 PIN_VARIABLE = "MSMAR_XLA_PIN"
-# The size of XLA:CPU's thread pools (PJRT's CPU client reads it): Eigen's matmul splits
-# its blocks over that pool whatever --xla_cpu_multi_thread_eigen says, so a dot with a
-# long contraction (k = 2048: 128 samples x 16 obstacle slots) sums in another order on 1
-# core than on 2. One thread on every machine; the cores serve the host devices.
-POOL_VARIABLE, POOL_THREADS = "PJRT_NPROC", "1"
+# The size of XLA:CPU's thread pool, fixed on every machine and at every device count.
+# Eigen splits a matmul's blocks over that pool whatever --xla_cpu_multi_thread_eigen
+# says, so a dot with a long contraction (k = 2048: 128 samples x 16 obstacle slots)
+# sums in an order that follows the pool's size; PJRT's CPU client sizes the pool
+# max(PJRT_NPROC, host devices), so a fixed PJRT_NPROC of at least the device count
+# keeps the order whatever the cores or the devices (docs/reliability.md). Two threads:
+# measured fastest of 1, 2 and 8 on 2 cores at 2 devices (8 threads oversubscribe them).
+POOL_VARIABLE, POOL_THREADS = "PJRT_NPROC", "2"
 DEVICE_FLAG = "--xla_force_host_platform_device_count"
 DEVICES_VARIABLE = "MSMAR_DEVICES"
 CACHE_VARIABLE = "MSMAR_XLA_CACHE"
@@ -83,20 +90,28 @@ def cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+def max_devices(environ=None) -> int:
+    """The most host devices whose numbers equal one device's: the thread pool's size
+    (PJRT_NPROC, `POOL_THREADS` unless the user sets it); more would grow the pool."""
+    environ = os.environ if environ is None else environ
+    given = environ.get(POOL_VARIABLE, POOL_THREADS).strip()
+    return int(given) if given.isdigit() and int(given) >= 1 else int(POOL_THREADS)
+
+
 def default_devices(environ=None) -> int:
-    """How many host devices msmar_jax asks XLA:CPU for: MSMAR_DEVICES (a count, or
-    `auto`: one per core), else 1. Not one per core by default: the quick profile's
-    stage 3 (with the shield's cloning) gives other last bits sharded over 2 host devices
-    than on one (docs/performance.md 5.3), so the core count would decide the numbers.
+    """How many host devices msmar_jax asks XLA:CPU for: MSMAR_DEVICES (a count up to
+    `max_devices`, or `auto`), else one per core the process may use, at most
+    `max_devices` (up to it the numbers do not depend on the device count).
     ValueError (naming the variable) for anything else."""
     environ = os.environ if environ is None else environ
+    most = max_devices(environ)
     given = environ.get(DEVICES_VARIABLE, "").strip()
-    if not given:
-        return 1
-    if given.lower() == "auto":
-        return cores()
-    if not given.isdigit() or int(given) < 1:
-        raise ValueError(f"{DEVICES_VARIABLE}={given!r}: must be a whole number >= 1 or auto")
+    if not given or given.lower() == "auto":
+        return min(cores(), most)
+    if not given.isdigit() or not 1 <= int(given) <= most:
+        pool = f"the XLA thread pool's size, {POOL_VARIABLE}"
+        raise ValueError(f"{DEVICES_VARIABLE}={given!r}: must be a whole number from 1 to "
+                         f"{most} ({pool}) or auto")  # fmt: skip
     return int(given)
 
 

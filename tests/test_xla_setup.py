@@ -1,6 +1,6 @@
 """The pinned XLA:CPU settings (msmar_jax.xla_setup): the flags and the pool size a child
 process gets, the compile held to one core, and the case that made both necessary: a dot
-with a long contraction, bitwise the same on 1 core as on 2."""
+with a long contraction, bitwise the same on 1 core as on 2 and on 1 host device as on 2."""
 
 from __future__ import annotations
 
@@ -27,10 +27,10 @@ np.save(sys.argv[1], np.asarray(jax.jit(jnp.dot)(a, b)))
 """
 
 
-def test_a_child_gets_the_pinned_flags_and_one_pool_thread_or_neither():
+def test_a_child_gets_the_pinned_flags_and_the_fixed_pool_size_or_neither():
     env = {"XLA_FLAGS": "--xla_cpu_max_isa=SSE4_2 --xla_force_host_platform_device_count=2"}
     on = xla_setup.environment(True, env)
-    assert on["PJRT_NPROC"] == "1" and on["MSMAR_XLA_PIN"] == "1"
+    assert on["PJRT_NPROC"] == "2" and on["MSMAR_XLA_PIN"] == "1"
     flags = on["XLA_FLAGS"].split()
     assert "--xla_cpu_max_isa=SSE4_2" in flags and "--xla_cpu_max_isa=AVX2" not in flags
     assert set(xla_setup.PINNED) - {"--xla_cpu_max_isa=AVX2"} <= set(flags)
@@ -68,12 +68,28 @@ def test_a_long_dot_is_bitwise_the_same_on_one_core_as_on_all(tmp_path):
     np.testing.assert_array_equal(outs[0], outs[1])
 
 
-def test_one_host_device_unless_told_and_a_given_count_is_replaced():
-    assert xla_setup.default_devices({}) == 1
-    assert xla_setup.default_devices({"MSMAR_DEVICES": "auto"}) == xla_setup.cores()
+def test_a_long_dot_is_bitwise_the_same_on_one_host_device_as_on_two(tmp_path):
+    """PJRT's CPU client sizes its thread pool max(PJRT_NPROC, host devices) and Eigen
+    splits this dot over the pool: with one pool thread the two answers differ in their
+    last bits; with the fixed pool (2 threads) they do not."""
+    outs = []
+    for devices in (1, 2):
+        env = xla_setup.child_devices(xla_setup.environment(True), devices)
+        out = tmp_path / f"dot_{devices}.npy"
+        subprocess.run([sys.executable, "-c", DOT, str(out)], env=env, check=True, timeout=120)
+        outs.append(np.load(out))
+    np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_one_host_device_per_core_up_to_the_pool_and_a_given_count_is_replaced():
     assert xla_setup.cores() == len(os.sched_getaffinity(0))
-    assert xla_setup.default_devices({"MSMAR_DEVICES": " 3 "}) == 3
-    for bad in ("0", "two", "-1", "1.5"):
+    one_per_core = min(xla_setup.cores(), 2)
+    assert xla_setup.max_devices({}) == 2 and xla_setup.max_devices({"PJRT_NPROC": "4"}) == 4
+    assert xla_setup.default_devices({}) == one_per_core
+    assert xla_setup.default_devices({"MSMAR_DEVICES": "auto"}) == one_per_core
+    assert xla_setup.default_devices({"MSMAR_DEVICES": " 2 "}) == 2
+    assert xla_setup.default_devices({"MSMAR_DEVICES": "3", "PJRT_NPROC": "4"}) == 3
+    for bad in ("0", "two", "-1", "1.5", "3"):
         with pytest.raises(ValueError, match=f"MSMAR_DEVICES={bad!r}: must be a whole number"):
             xla_setup.default_devices({"MSMAR_DEVICES": bad})
     flags = "--xla_cpu_max_isa=AVX2 --xla_force_host_platform_device_count=2"
@@ -87,14 +103,25 @@ def test_one_host_device_unless_told_and_a_given_count_is_replaced():
     assert child["MSMAR_DEVICES"] == "3" and xla_setup.host_devices_in(child["XLA_FLAGS"]) == 3
 
 
-def test_a_bad_msmar_devices_is_one_line_and_exit_2(tmp_path):
+def test_a_bad_msmar_devices_or_more_devices_than_the_pool_is_one_line_and_exit_2(tmp_path):
     env = {**os.environ, "MSMAR_DEVICES": "two"}
     done = subprocess.run([sys.executable, "-m", "msmar_jax", "train", "--seeds", "1", "--out",
                            str(tmp_path / "run")], env=env, capture_output=True, text=True,
                           timeout=120)  # fmt: skip
     assert done.returncode == 2
     assert done.stderr.strip() == (
-        "msmar train: error: MSMAR_DEVICES='two': must be a whole number >= 1 or auto"
+        "msmar train: error: MSMAR_DEVICES='two': must be a whole number from 1 to 2 (the XLA "
+        "thread pool's size, PJRT_NPROC) or auto"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MSMAR_DEVICES"}
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=3"  # a count that stays
+    done = subprocess.run([sys.executable, "-m", "msmar_jax", "train", "--seeds", "1", "--out",
+                           str(tmp_path / "run")], env=env, capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.returncode == 2 and not (tmp_path / "run").exists()
+    assert done.stderr.strip() == (
+        "msmar train: error: JAX has 3 host devices: at most 2, the XLA thread pool's size "
+        "(PJRT_NPROC), keep a run's numbers (more grow the pool); set MSMAR_DEVICES=1..2"
     )
 
 

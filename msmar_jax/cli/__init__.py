@@ -71,7 +71,7 @@ def add_devices_option(parser: argparse.ArgumentParser, what: str) -> None:
     parser.add_argument(
         "--devices", type=int_in(1, 4097), default=None,
         help=f"shard {what} over N JAX devices (default: all JAX has; on a CPU "
-        "MSMAR_DEVICES host devices, default 1, auto: one per core; 1: no sharding)",
+        "MSMAR_DEVICES host devices, default one per core up to 2; 1: no sharding)",
     )  # fmt: skip
 
 
@@ -98,7 +98,8 @@ def add_engine_options(parser: argparse.ArgumentParser) -> None:
 
 def use_devices(n: int | None) -> int:
     """The device count of `--devices n` (None: every device), with XLA asked for n host
-    devices before JAX starts; ConfigError (one line) where JAX has fewer."""
+    devices before JAX starts; ConfigError (one line) where JAX has fewer, or more host
+    devices than the XLA thread pool's size (they would change the numbers)."""
     from msmar_jax import xla_setup
     from msmar_jax.runs import spec
     from msmar_jax.runs.config import ConfigError
@@ -111,6 +112,13 @@ def use_devices(n: int | None) -> int:
         raise ConfigError(
             f"--devices {n}: JAX sees {have} device(s) (it started before "
             f"--devices could ask for more; set {xla_setup.DEVICES_VARIABLE}={n})"
+        )
+    most = xla_setup.max_devices()
+    if have > most and spec.platform() == "cpu":
+        raise ConfigError(
+            f"JAX has {have} host devices: at most {most}, the XLA thread pool's size "
+            f"({xla_setup.POOL_VARIABLE}), keep a run's numbers (more grow the pool); set "
+            f"{xla_setup.DEVICES_VARIABLE}=1..{most}"
         )
     return have if n is None else n
 

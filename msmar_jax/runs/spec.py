@@ -46,8 +46,13 @@ def runs_mesh(devices: int | None = None) -> Mesh | None:
 
 def default_devices() -> int:
     """The devices runs are sharded over by default: every device JAX has (on a CPU the
-    host devices msmar_jax asked for, one per core: msmar_jax.xla_setup)."""
+    host devices msmar_jax asked for, one per core up to 2: msmar_jax.xla_setup)."""
     return len(jax.devices())
+
+
+def platform() -> str:
+    """The platform JAX runs on: "cpu", "gpu" or "tpu" (starts the backend)."""
+    return jax.default_backend()
 
 
 def padding(runs: int, devices: int) -> tuple[int, int]:
