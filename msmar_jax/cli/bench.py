@@ -63,7 +63,7 @@ def _evaders(text: str) -> tuple[str, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=("env", "train", "sweep", "peers", "scaling"),
+    parser.add_argument("what", choices=("env", "train", "sweep", "peers", "scaling", "pipeline"),
                         help="which benchmark")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     parser.add_argument("--xla", type=_choices("XLA setting", ("pinned", "unpinned")),
@@ -111,6 +111,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="SEEDS:AXIS:DEVICES,...",
                         help="train: only these cells, e.g. 8:map:1,8:map:2 (default 1 and 16 "
                              "seeds vmapped, 16 mapped, 16 of both on 2 devices)")  # fmt: skip
+    parser.add_argument("--target", choices=("table1", "table2", "figures", "all"),
+                        default="all",
+                        help="pipeline: the msmar reproduce target to cost")  # fmt: skip
+    parser.add_argument("--profile", default="full",
+                        help="pipeline: the config's profile whose shapes and budgets are "
+                             "costed (default full)")  # fmt: skip
+    parser.add_argument("--seeds", type=int, default=8,
+                        help="pipeline: seeds per entry (default 8)")  # fmt: skip
+    parser.add_argument("--device-counts", type=_positive_ints, default=(1, 2),
+                        help="pipeline: host device counts to time each group on "
+                             "(default 1,2)")  # fmt: skip
     parser.add_argument("--plot", default=None, metavar="PNG",
                         help="scaling: also draw the curves into this PNG")  # fmt: skip
 
@@ -168,9 +179,29 @@ def _peers(args) -> int:
     return 0
 
 
+def _pipeline(args) -> int:
+    from msmar_jax import xla_setup
+    from msmar_jax.cli import DEFAULT_CONFIG, bench_pipeline
+
+    most = xla_setup.max_devices()
+    if max(args.device_counts) > most or args.seeds < 1:
+        print(f"msmar bench: error: --device-counts must be 1..{most} (the XLA thread pool's "
+              "size) and --seeds >= 1", file=sys.stderr)  # fmt: skip
+        return 2
+    report = bench_pipeline.bench_pipeline(DEFAULT_CONFIG, args.profile, args.seeds,
+                                           args.target, args.device_counts, log=_log)  # fmt: skip
+    if args.json:
+        print(json.dumps(report))
+    else:
+        bench_pipeline.print_table(report)
+    return 0
+
+
 def run(args) -> int:
     if args.what == "peers":
         return _peers(args)
+    if args.what == "pipeline":
+        return _pipeline(args)
     if args.what == "scaling":
         from msmar_jax.cli import bench_scaling
 
