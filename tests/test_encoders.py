@@ -2,6 +2,7 @@
 
 import functools
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 
 from msmar_jax.core.networks import (
     ENCODER_KINDS,
+    MLP,
     AttentionEncoder,
     LSTMEncoder,
     MLPEncoder,
@@ -252,6 +254,70 @@ def np_rnn(params, x):
     return h
 
 
+def np_lstm(params, x):
+    """NumPy LSTM (flax's OptimizedLSTMCell: gates i, f, g, o) over rows of x [M, F]."""
+    p = params["params"]
+    e = _relu(_dense(p["slot_mlp"]["out"], x))
+    cell = p["scan"]["cell"]
+    c, h = np.zeros(OUT), np.zeros(OUT)
+    sigmoid = lambda v: 1.0 / (1.0 + np.exp(-v))  # noqa: E731
+    for row in e:
+        gate = {g: _dense(cell[f"h{g}"], h) + _dense(cell[f"i{g}"], row) for g in "ifgo"}
+        c = sigmoid(gate["f"]) * c + sigmoid(gate["i"]) * np.tanh(gate["g"])
+        h = sigmoid(gate["o"]) * np.tanh(c)
+    return h
+
+
+class _FlaxStep(nn.Module):
+    """The oracle step: flax's own cell, a padded slot keeping the carry."""
+
+    cell: str
+
+    @nn.compact
+    def __call__(self, carry, inputs):
+        x, m = inputs
+        cell = nn.OptimizedLSTMCell if self.cell == "lstm" else nn.SimpleCell
+        new, _ = cell(OUT, name="cell")(carry, x)
+        return jax.tree.map(lambda n, o: jnp.where(m[..., None], n, o), new, carry), None
+
+
+class _FlaxRecurrent(nn.Module):
+    """The encoder written with `nn.scan` over flax's cell (every slot computed)."""
+
+    cell: str
+
+    @nn.compact
+    def __call__(self, obstacles, mask):
+        x = jnp.where(mask[..., None], obstacles, 0.0)
+        x = nn.relu(MLP(HIDDEN, nn.relu, named_layers=True, name="slot_mlp")(x))
+        zeros = jnp.zeros(mask.shape[:-1] + (OUT,))
+        carry = (zeros, zeros) if self.cell == "lstm" else zeros
+        scan = nn.scan(_FlaxStep, variable_broadcast="params", split_rngs={"params": False})
+        carry, _ = scan(self.cell, name="scan")(carry, (jnp.moveaxis(x, -2, 0), mask.T))
+        return carry[1] if self.cell == "lstm" else carry
+
+
+@pytest.mark.parametrize("cls,cell", [(LSTMEncoder, "lstm"), (RNNEncoder, "rnn")])
+def test_recurrent_is_bitwise_flax_cell_scan(cls, cell):
+    """Skipping a slot padded in every row changes no bit of z or of any gradient, and
+    the parameters (names, shapes, init) are flax's cell's."""
+    enc, ref = cls(HIDDEN, OUT), _FlaxRecurrent(cell)
+    obs = _obstacles(13, (4, N, F))
+    counts = np.array([0, 1, 3, 2])  # filled nearest first: slots 3-5 padded in every row
+    mask = np.arange(N)[None, :] < counts[:, None]
+    mask[3, 3] = True  # slot 3 filled in one row only: computed, masked elsewhere
+    init = enc.init(KEY, obs, mask)
+    _assert_tree_equal(ref.init(KEY, obs, mask), init)
+    params = _params(enc)
+    np.testing.assert_array_equal(
+        np.asarray(_apply(enc, params, obs, mask)), np.asarray(_apply(ref, params, obs, mask))
+    )
+    ours, theirs = _grads(enc, params, obs, mask), _grads(ref, params, obs, mask)
+    _assert_tree_equal(ours, theirs)
+    assert np.any(np.asarray(ours[0]["params"]["scan"]["cell"]["h" if cell == "rnn" else "hf"]
+                             ["kernel"]) != 0.0)  # fmt: skip
+
+
 @pytest.mark.parametrize("cls", [LSTMEncoder, RNNEncoder])
 def test_recurrent_skips_padded_slots(cls):
     enc = cls(HIDDEN, OUT)
@@ -271,9 +337,9 @@ def test_recurrent_skips_padded_slots(cls):
     # All masked leaves the zero initial carry.
     z_none = _apply(enc, params, obs, np.zeros(N, bool))
     np.testing.assert_array_equal(np.asarray(z_none), np.zeros(OUT, np.float32))
-    if cls is RNNEncoder:
-        want = np_rnn(params, valid_rows.astype(np.float64))
-        np.testing.assert_allclose(np.asarray(z_unpadded), want, rtol=1e-5, atol=1e-6)
+    oracle = np_rnn if cls is RNNEncoder else np_lstm
+    want = oracle(params, valid_rows.astype(np.float64))
+    np.testing.assert_allclose(np.asarray(z_unpadded), want, rtol=1e-5, atol=1e-6)
 
 
 def test_recurrent_vmap_matches_unpadded_items():

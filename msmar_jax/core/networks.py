@@ -18,6 +18,7 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from flax.linen.recurrent import DenseParams
 
 from envs.observation import EGO_SIZE, OBSTACLE_FEATURES
 
@@ -113,30 +114,68 @@ class MLPEncoder(SlotEncoder):
         return z
 
 
-class _MaskedStep(nn.Module):
-    """One recurrent step over a slot; a padded slot (m False) leaves the carry unchanged."""
+class _CellParams(nn.Module):
+    """The parameters of flax's `nn.OptimizedLSTMCell` ("lstm") or `nn.SimpleCell` ("rnn"):
+    the same names, shapes and initialisers, so a tree (and its init) is the cell's.
+    Returns (input kernel, input bias or None, hidden kernel, hidden bias or None), the
+    lstm's four gates (i, f, g, o) side by side in each, as the cell concatenates them."""
 
     features: int
     cell: str  # "lstm" | "rnn"
 
     @nn.compact
-    def __call__(self, carry, inputs):
-        x, m = inputs  # x [..., D], m [...]
-        if self.cell == "lstm":
-            new_carry, _ = nn.OptimizedLSTMCell(self.features, name="cell")(carry, x)
-        else:
-            new_carry, _ = nn.SimpleCell(self.features, name="cell")(carry, x)
-        carry = jax.tree.map(lambda new, old: jnp.where(m[..., None], new, old), new_carry, carry)
-        return carry, None
+    def __call__(self, d_in: int):
+        h, x = jnp.zeros((self.features,)), jnp.zeros((d_in,))
+        orthogonal = nn.initializers.orthogonal()
+        if self.cell == "rnn":  # SimpleCell: tanh(Dense_i(x) + Dense_h(h)), h without bias
+            wi, bi = DenseParams(self.features, use_bias=True, name="i")(x)
+            wh, _ = DenseParams(self.features, use_bias=False, kernel_init=orthogonal,
+                                name="h")(h)  # fmt: skip
+            return wi, bi, wh, None
+        gi = [DenseParams(self.features, use_bias=False, name=f"i{g}")(x) for g in "ifgo"]
+        gh = [DenseParams(self.features, use_bias=True, kernel_init=orthogonal, name=f"h{g}")(h)
+              for g in "ifgo"]  # fmt: skip
+        cat = lambda parts: jnp.concatenate(parts, axis=-1)  # noqa: E731
+        return cat([k for k, _ in gi]), None, cat([k for k, _ in gh]), cat([b for _, b in gh])
 
 
-_ScanStep = nn.scan(
-    _MaskedStep,
-    variable_broadcast="params",
-    split_rngs={"params": False},
-    in_axes=0,
-    out_axes=0,
-)
+class _SlotScan(nn.Module):
+    """The cell over the slots (axis 0 of xs) in order, a padded slot (m False) leaving the
+    carry unchanged: flax's cell step's arithmetic (bitwise `nn.scan` over the cell),
+    except that a slot padded in every row of the batch is skipped (`lax.cond`) instead of
+    computed and discarded. Slots are filled nearest first and only within sensing range,
+    so most batches fill a few of the 16 and the rest cost nothing (under `jax.vmap` the
+    cond becomes a select and computes every slot, with the same result). The 16 steps
+    are unrolled: XLA's CPU loop pays a dispatch per op per step, which dominated."""
+
+    features: int
+    cell: str
+
+    @nn.compact
+    def __call__(self, carry, xs, ms):
+        wi, bi, wh, bh = _CellParams(self.features, self.cell, name="cell")(xs.shape[-1])
+
+        def cell(carry, x):
+            if self.cell == "rnn":  # SimpleCell: Dense_i(x) + Dense_h(h)
+                return jnp.tanh((jnp.dot(x, wi) + bi) + jnp.dot(carry, wh))
+            c, h = carry  # OptimizedLSTMCell: gate = Dense_h(h) + Dense_i(x)
+            hi, hf, hg, ho = jnp.split(jnp.dot(h, wh) + bh, 4, axis=-1)
+            xi, xf, xg, xo = jnp.split(jnp.dot(x, wi), 4, axis=-1)
+            i, f = jax.nn.sigmoid(hi + xi), jax.nn.sigmoid(hf + xf)
+            g, o = jnp.tanh(hg + xg), jax.nn.sigmoid(ho + xo)
+            new_c = f * c + i * g
+            return new_c, o * jnp.tanh(new_c)
+
+        def masked(carry, x, m):
+            new = cell(carry, x)
+            return jax.tree.map(lambda n, o: jnp.where(m[..., None], n, o), new, carry)
+
+        def step(carry, inputs):
+            x, m = inputs
+            return jax.lax.cond(jnp.any(m), masked, lambda c, x, m: c, carry, x, m), None
+
+        carry, _ = jax.lax.scan(step, carry, (xs, ms), unroll=True)
+        return carry
 
 
 def _recurrent_encode(module: nn.Module, obstacles, mask, cell: str) -> jax.Array:
@@ -149,7 +188,7 @@ def _recurrent_encode(module: nn.Module, obstacles, mask, cell: str) -> jax.Arra
     zeros = jnp.zeros(mask.shape[:-1] + (module.out,), dtype=jnp.float32)
     carry = (zeros, zeros) if cell == "lstm" else zeros
     xs, ms = jnp.moveaxis(x, -2, 0), jnp.moveaxis(mask, -1, 0)  # slots first, in order
-    carry, _ = _ScanStep(module.out, cell, name="scan")(carry, (xs, ms))
+    carry = _SlotScan(module.out, cell, name="scan")(carry, xs, ms)
     z = carry[1] if cell == "lstm" else carry  # OptimizedLSTMCell carry is (c, h)
     chex.assert_shape(z, mask.shape[:-1] + (module.out,))
     return z
