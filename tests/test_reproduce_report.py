@@ -224,10 +224,14 @@ def test_markdown_cells_of_six_seeds():
     assert ref["success_rate"] == f"0.600 [{lo:.3f}, {hi:.3f}]"
     assert ref["diff success"] == "-" and ref["P(improve) success"] == "-"
     assert ref["paper (1 seed x 21 episodes)"] == "success 0.6191, safe 0.9902, time 87.0 s"
-    # success time of Pursuit only: Student t over 6 seeds of [50, 48, 52, 46, 47, 51]
-    sem = scipy.stats.sem(PURSUIT["success_time_s"])
-    tlo, thi = scipy.stats.t.interval(0.95, 5, loc=49.0, scale=sem)
-    assert pursuit["success_time_s"] == f"49.0 [{tlo:.1f}, {thi:.1f}]" == "49.0 [46.5, 51.5]"
+    # success time of Pursuit only: percentile bootstrap over 6 seeds of [50, 48, 52, 46, 47,
+    # 51]; scipy's (another generator) agrees to resampling noise
+    boot = scipy.stats.bootstrap((PURSUIT["success_time_s"],), np.mean, n_resamples=10_000,
+                                 method="percentile", random_state=0).confidence_interval  # fmt: skip
+    t_lo, t_hi = _row(t, "pursuit_only")["metrics"]["success_time_s"]["ci95"]
+    assert abs(t_lo - boot.low) < 0.15 and abs(t_hi - boot.high) < 0.15
+    assert 46.0 <= t_lo < 49.0 < t_hi <= 52.0
+    assert pursuit["success_time_s"] == f"49.0 [{t_lo:.1f}, {t_hi:.1f}]"
     assert pursuit["diff success"] == "+0.050 [0.050, 0.050]"
     assert pursuit["diff reach-avoid"] == "-0.250 [-0.250, -0.250]"
     assert pursuit["P(improve) reach-avoid"] == "0.00 [0.00, 0.00]"

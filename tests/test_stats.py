@@ -253,3 +253,24 @@ def test_evaluate_paired_uses_episodes_below_five_seeds_and_seeds_from_five():
     (a5, oa5), (b5, ob5) = side(0.7, 5), side(0.4, 5)
     many = evaluate_stats.paired(a5, b5, oa5, ob5)
     assert many["success_rate"]["interval"] == "paired percentile bootstrap over 5 seeds"
+
+
+def test_duration_ci_stays_non_negative():
+    from msmar_jax.core.stats import duration_ci
+
+    # two seeds far apart: Student t reaches below 0 and is cut there (hand numbers)
+    few = duration_ci([1.0, 200.0])
+    half = scipy.stats.t.ppf(0.975, 1) * np.std([1.0, 200.0], ddof=1) / math.sqrt(2)
+    assert few.mean == 100.5 and few.lo == 0.0 and few.hi == pytest.approx(100.5 + half)
+    assert few.method == "Student t over 2 seeds, cut at 0" and half > 100.5
+    narrow = duration_ci([40.0, 42.0, 44.0])
+    assert narrow.method == "Student t over 3 seeds" and narrow.lo > 0
+    one = duration_ci([7.0])
+    assert (one.lo, one.hi) == (7.0, 7.0) and one.method == "one seed: its value, no interval"
+    # from 5 seeds on a percentile bootstrap: inside [min, max], even for a skewed spread
+    x = [0.5, 0.7, 0.6, 300.0, 0.4, 0.8, 0.5, 0.9]
+    boot = duration_ci(x)
+    assert boot.method == "percentile bootstrap over 8 seeds"
+    assert 0.4 <= boot.lo < boot.mean < boot.hi <= 300.0
+    with pytest.raises(ValueError, match="durations >= 0"):
+        duration_ci([1.0, -2.0])

@@ -229,6 +229,27 @@ def rate_ci(per_seed, episodes: int | None = None, level: float = 0.95) -> RateC
     return RateCI(mean, lo, hi, f"Wilson over {n} pooled episodes ({x.size} seeds)")
 
 
+def duration_ci(values, level: float = 0.95) -> RateCI:
+    """Mean over seeds of a duration (>= 0, finite) with an interval that stays >= 0:
+    the percentile bootstrap over seeds from BOOTSTRAP_MIN_SEEDS seeds on (inside [min,
+    max] of the values); below, the Student t interval with its lower end cut at 0,
+    which only removes impossible values, and the method says so."""
+    x = _clean(values, "raise", "values")
+    if np.any(x < 0) or not np.all(np.isfinite(x)):
+        raise ValueError("duration_ci needs finite durations >= 0")
+    seeds = f"{x.size} seed" + ("s" if x.size != 1 else "")
+    if x.size >= BOOTSTRAP_MIN_SEEDS:
+        lo, hi = bootstrap_ci(x, level)
+        return RateCI(float(x.mean()), lo, hi, f"percentile bootstrap over {seeds}")
+    if x.size == 1:
+        return RateCI(float(x[0]), float(x[0]), float(x[0]), "one seed: its value, no interval")
+    ci = _t_interval(x, level)
+    how = f"Student t over {seeds}"
+    if ci.lo < 0.0:
+        how += ", cut at 0"
+    return RateCI(ci.mean, max(ci.lo, 0.0), ci.hi, how)
+
+
 # ------------------------------------------------------------------ paired differences
 
 

@@ -52,8 +52,9 @@ def summarise(per_seed: list[dict[str, float]], episodes: int | None = None) -> 
     interval inside [0, 1] (`stats.rate_ci`: a percentile bootstrap over seeds from
     stats.BOOTSTRAP_MIN_SEEDS seeds on; below, the Wilson interval of the pooled
     `episodes` per seed for the episode rates, the bootstrap for the step fractions).
-    The success time (seconds) is a Student t over the seeds with a success (those
-    without are left out and counted; inf when none succeeds)."""
+    The success time (seconds) is over the seeds with a success (those without are left
+    out and counted; inf when none succeeds), `stats.duration_ci`: a percentile
+    bootstrap from stats.BOOTSTRAP_MIN_SEEDS seeds on, else Student t cut at 0."""
     out = {}
     for name in METRICS:
         values = np.asarray([s[name] for s in per_seed], np.float64)
@@ -63,9 +64,9 @@ def summarise(per_seed: list[dict[str, float]], episodes: int | None = None) -> 
                 out[name] = {"mean": float("inf"), "ci95": [float("inf"), float("inf")],
                              "interval": "no seed with a success"}  # fmt: skip
             else:
-                ci = stats.mean_ci(finite)
-                how = (f"Student t over {finite.size} seeds with a success" if finite.size > 1
-                       else "one seed with a success: its value, no interval")  # fmt: skip
+                ci = stats.duration_ci(finite)
+                how = ci.method.replace("seeds", "seeds with a success", 1).replace(
+                    "one seed:", "one seed with a success:")
                 out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi], "interval": how}
             out[name]["seeds_without_success"] = int(values.size - finite.size)
             continue

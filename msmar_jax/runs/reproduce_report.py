@@ -3,7 +3,7 @@
 held-out keys for every row, so differences are paired by seed):
 
 - each docs/metrics.md 3.7 metric's mean over seeds with a 95% interval (`sweep_report.summarise`:
-  rates stay in [0, 1]; the success time is a Student t over the seeds with a success);
+  rates stay in [0, 1]; the success time, over the seeds with a success, >= 0);
 - the paired difference row - reference (MSMAR) per metric: a percentile bootstrap over
   the seeds' differences from `stats.BOOTSTRAP_MIN_SEEDS` seeds on, else Student t;
 - the probability that the row beats the reference (rliable's probability of

@@ -5,7 +5,7 @@ TEST keys (reported, never used to choose).
 
 Intervals of rates stay in [0, 1] (`stats.rate_ci`: a percentile bootstrap over seeds
 from 5 seeds on, else a Wilson interval of the pooled episodes); the success time
-(seconds) keeps the Student-t interval over the seeds with a success."""
+(seconds) is over the seeds with a success and stays >= 0 (`stats.duration_ci`)."""
 
 from __future__ import annotations
 
