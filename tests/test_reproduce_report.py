@@ -226,8 +226,9 @@ def test_markdown_cells_of_six_seeds():
     assert ref["paper (1 seed x 21 episodes)"] == "success 0.6191, safe 0.9902, time 87.0 s"
     # success time of Pursuit only: percentile bootstrap over 6 seeds of [50, 48, 52, 46, 47,
     # 51]; scipy's (another generator) agrees to resampling noise
-    boot = scipy.stats.bootstrap((PURSUIT["success_time_s"],), np.mean, n_resamples=10_000,
-                                 method="percentile", random_state=0).confidence_interval  # fmt: skip
+    boot = scipy.stats.bootstrap((PURSUIT["success_time_s"],), np.mean, n_resamples=10**4,
+                                 method="percentile", random_state=0)  # fmt: skip
+    boot = boot.confidence_interval
     t_lo, t_hi = _row(t, "pursuit_only")["metrics"]["success_time_s"]["ci95"]
     assert abs(t_lo - boot.low) < 0.15 and abs(t_hi - boot.high) < 0.15
     assert 46.0 <= t_lo < 49.0 < t_hi <= 52.0

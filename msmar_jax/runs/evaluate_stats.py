@@ -66,7 +66,8 @@ def summarise(per_seed: list[dict[str, float]], episodes: int | None = None) -> 
             else:
                 ci = stats.duration_ci(finite)
                 how = ci.method.replace("seeds", "seeds with a success", 1).replace(
-                    "one seed:", "one seed with a success:")
+                    "one seed:", "one seed with a success:"
+                )
                 out[name] = {"mean": ci.mean, "ci95": [ci.lo, ci.hi], "interval": how}
             out[name]["seeds_without_success"] = int(values.size - finite.size)
             continue
