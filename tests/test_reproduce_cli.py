@@ -157,3 +157,44 @@ def test_a_finished_reproduction_reruns_nothing_and_draws_its_figures(reproduced
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     speed = figs["learning_speed"]["entries"]
     assert list(speed) == ["msmar"] and len(speed["msmar"]["auc_danger"]) == 2
+
+
+class _Spy(engines.LocalEngine):
+    """The local engine, recording every unit it is given."""
+
+    def __init__(self):
+        super().__init__(progress=False)
+        self.tasks = []
+
+    def map(self, tasks):
+        self.tasks += tasks
+        return super().map(tasks)
+
+
+def test_a_committed_store_copied_to_a_fresh_folder_trains_only_what_is_missing(
+    reproduced, work, tmp_path
+):  # fmt: skip
+    """What git keeps of a reproduction (.gitignore: no checkpoints, no event files) is
+    enough: a fresh folder holding it retrains only a removed training, bitwise the
+    stored one, evaluates nothing again and writes the same table."""
+    import shutil
+
+    out, _ = reproduced
+    root, _ = work
+    fresh = tmp_path / "clone" / "reproduce_full"
+    shutil.copytree(out, fresh, ignore=shutil.ignore_patterns("checkpoints", "tb"))
+    assert not list(fresh.glob("units/*/checkpoints"))
+    removed = sorted((fresh / "results" / "negative_reward").glob("*.msgpack"))[0]
+    stored = removed.read_bytes()
+    removed.unlink()
+    spy = _Spy()
+    rep = reproduce.Reproduction(root / "tiny.toml", None, None, fresh, progress=False)
+    rep.run("table2", spy)
+    assert [(t["kind"], t["stage"], [r["id"] for r in t["runs"]]) for t in spy.tasks] == [
+        ("train", "negative_reward", [removed.stem])
+    ]
+    assert removed.read_bytes() == stored  # the same training, bitwise
+    want, got = (json.loads((d / "table2.json").read_text()) for d in (out, fresh))
+    for row_want, row_got in zip(want["rows"], got["rows"], strict=True):
+        assert row_got["name"] == row_want["name"]
+        assert row_got["per_seed"] == row_want["per_seed"]

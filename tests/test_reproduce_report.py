@@ -318,3 +318,26 @@ def test_entries_must_agree_on_seeds_and_hold_the_reference():
         rr.build_table("table2", good, reference="primal_dual")
     with pytest.raises(ValueError, match="episodes per seed"):
         rr.build_table("table2", [good[0], {**good[1], "episodes": 10}])
+
+
+@pytest.mark.parametrize("path,ignored", [
+    ("units/train-pursuit-0123/checkpoints/1/replay", True),
+    ("units/train-pursuit-0123/tb/events.out", True),
+    ("units/train-pursuit-0123/unit.json", False),
+    ("units/train-pursuit-0123/metrics.jsonl", False),
+    ("results/pursuit/0123.msgpack", False),
+    ("results/test/0123.json", False),
+])  # fmt: skip
+def test_git_keeps_a_reproduction_store_without_its_checkpoints(path, ignored):
+    """experiments/results/reproduce_full/ is committed as the store a clean clone
+    resumes from (the slow test copies it with the same rule): results and unit records
+    kept, checkpoints (replays) and event files ignored."""
+    import pathlib
+    import subprocess
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    full = f"experiments/results/reproduce_full/{path}"
+    done = subprocess.run(["git", "check-ignore", "-q", full], cwd=root, check=False)
+    assert done.returncode == (0 if ignored else 1), full
