@@ -333,10 +333,11 @@ def test_git_keeps_a_reproduction_store_without_its_checkpoints(path, ignored):
     resumes from (the slow test copies it with the same rule): results and unit records
     kept, checkpoints (replays) and event files ignored."""
     import pathlib
+    import shutil
     import subprocess
 
     root = pathlib.Path(__file__).resolve().parents[1]
-    if not (root / ".git").exists():
+    if not (root / ".git").exists() or shutil.which("git") is None:
         pytest.skip("not a git checkout")
     full = f"experiments/results/reproduce_full/{path}"
     done = subprocess.run(["git", "check-ignore", "-q", full], cwd=root, check=False)
