@@ -198,3 +198,7 @@ def test_a_committed_store_copied_to_a_fresh_folder_trains_only_what_is_missing(
     for row_want, row_got in zip(want["rows"], got["rows"], strict=True):
         assert row_got["name"] == row_want["name"]
         assert row_got["per_seed"] == row_want["per_seed"]
+    record = json.loads((fresh / "reproduce.json").read_text())
+    calls = record["invocations"]
+    assert calls[-1]["units_run"] == 1 and len(calls) >= 2
+    assert record["total_wall_s"] == pytest.approx(sum(c["wall_s"] for c in calls), abs=0.2)

@@ -342,3 +342,26 @@ def test_git_keeps_a_reproduction_store_without_its_checkpoints(path, ignored):
     full = f"experiments/results/reproduce_full/{path}"
     done = subprocess.run(["git", "check-ignore", "-q", full], cwd=root, check=False)
     assert done.returncode == (0 if ignored else 1), full
+
+
+def test_reproduce_json_keeps_every_invocation(tmp_path):
+    """A resumed or re-run reproduction appends its call: the wall time of the calls
+    that trained is not overwritten by a re-run that only redraws the tables."""
+    import json
+    import pathlib
+
+    from msmar_jax.runs import reproduce
+
+    config = pathlib.Path(__file__).resolve().parents[1] / "experiments/configs/msmar.toml"
+    rep = reproduce.Reproduction(config, "quick", 2, tmp_path, progress=False)
+    assert rep.previous_invocations() == []
+    (tmp_path / reproduce.RECORD).write_text("{not json")
+    assert rep.previous_invocations() == []
+    legacy = {"target": "table2", "wall_s": 5000.0, "units": [{}, {}, {}]}
+    (tmp_path / reproduce.RECORD).write_text(json.dumps(legacy))
+    assert rep.previous_invocations() == [
+        {"command": None, "target": "table2", "wall_s": 5000.0, "units_run": 3, "date": None}
+    ]
+    calls = [{"command": "msmar reproduce table2", "wall_s": 1.5}, {"command": "x", "wall_s": 2}]
+    (tmp_path / reproduce.RECORD).write_text(json.dumps({"invocations": calls, "wall_s": 2}))
+    assert rep.previous_invocations() == calls

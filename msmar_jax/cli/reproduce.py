@@ -38,6 +38,7 @@ def run(args) -> int:
         raise ValueError(f"{args.config}: no such config file")
     rep = reproduce.Reproduction(args.config, args.profile, args.seeds, args.out, args.set,
                                  progress=not args.quiet, devices=devices)  # fmt: skip
+    rep.command = " ".join(["msmar", *sys.argv[1:]])
     with run_io.RunLock(rep.out):
         engine = engines.make(args.engine, args.address, progress=not args.quiet)
         try:

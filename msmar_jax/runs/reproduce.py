@@ -83,6 +83,7 @@ class Reproduction:
         self.entries = entries(self.base)
         self.progress = progress
         self.devices = devices  # None: every device (spec.default_devices)
+        self.command: str | None = None  # the command line, for reproduce.json
 
     def _say(self, text: str) -> None:
         if self.progress:
@@ -121,9 +122,28 @@ class Reproduction:
                 record["files"] += [p.name for p in reproduce_report.write(self.out, built)]
         record["wall_s"] = round(time.perf_counter() - t0, 1)
         record["units"] = s.units
+        record["invocations"] = [*self.previous_invocations(), {
+            "command": self.command, "target": target, "wall_s": record["wall_s"],
+            "units_run": len(s.units), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }]  # fmt: skip
+        record["total_wall_s"] = round(sum(i["wall_s"] for i in record["invocations"]), 1)
         self.sweep, self.by_name, self.record = s, by_name, record
         self.save()
         return record
+
+    def previous_invocations(self) -> list[dict]:
+        """The calls recorded in this folder's reproduce.json before this one (a resumed
+        reproduction's wall time is their sum); a record from before the history counts
+        as one call; an unreadable one is left out."""
+        path = self.out / RECORD
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return []
+        if "invocations" in old:
+            return list(old["invocations"])
+        return [{"command": None, "target": old.get("target"), "wall_s": old.get("wall_s", 0.0),
+                 "units_run": len(old.get("units", [])), "date": None}]  # fmt: skip
 
     def save(self) -> None:
         """(Re)write reproduce.json (atomically)."""
