@@ -88,6 +88,9 @@ def test_table2_rows_are_every_method_on_the_same_keys(reproduced):
     for label in ("negative reward", "primal-dual", "pursuit only", "msmar_spec"):
         assert label in md
     assert len((out / "table2.csv").read_text().splitlines()) == 1 + len(ENTRIES)
+    claims = {c["key"]: c for c in json.loads((out / "claims.json").read_text())["claims"]}
+    assert claims["multi_step"]["verdict"] == "not judged"  # Table 1 was not built
+    assert claims["primal_dual_safer_slower"]["verdict"] != "not judged"
 
 
 def test_stages_are_shared_across_methods(reproduced):

@@ -3,8 +3,9 @@
 train every run the paper's tables and figures need (shared stages, grouped compiles:
 `runs.reproduce`; sharded over every device by default), evaluate them on the shared
 held-out test keys, and write table1/table2 (.md/.csv/.json), fig2_*/fig3_training/
-fig4_ablation (.png) and reproduce.json into --out. Re-running the same command skips
-finished runs and resumes unfinished ones."""
+fig4_ablation (.png), claims.md/.json (the paper's claims judged on the tables built
+so far: `runs.reproduce_claims`) and reproduce.json into --out. Re-running the same
+command skips finished runs and resumes unfinished ones."""
 
 from __future__ import annotations
 
@@ -53,6 +54,11 @@ def run(args) -> int:
             record["learning_speed"] = figs["learning_speed"]
             record["fig2_episodes"] = figs["fig2_episodes"]
             rep.save()
+        from msmar_jax.runs import reproduce_claims
+
+        judged = reproduce_claims.judge(reproduce_claims.load(rep.out))
+        record["files"] += [p.name for p in reproduce_claims.write(rep.out, judged)]
+        rep.save()
     for name in record["files"]:
         if name.endswith(".md"):
             print((rep.out / name).read_text())
