@@ -23,6 +23,7 @@ from envs.params import (
     EnvParams,
     curriculum_params,
     make_params,
+    override_params,
     stack_params,
 )
 
@@ -30,6 +31,6 @@ __all__ = [
     "CURRICULUM", "EGO_SIZE", "EVADERS", "OBSTACLE_FEATURES", "SCENARIOS", "EnvConfig",
     "EnvParams", "FreshAutoResetWrapper", "GameState", "PursuitEnv", "StepInfo",
     "auto_reset_step", "batch_auto_reset_step", "curriculum_params", "failure_margin", "make",
-    "make_params", "observation_size", "reset", "split_observation", "stack_params", "step",
-    "target_margin",
+    "make_params", "observation_size", "override_params", "reset", "split_observation",
+    "stack_params", "step", "target_margin",
 ]  # fmt: skip

@@ -231,22 +231,33 @@ def validate_params(cfg: EnvConfig, values: dict[str, float]) -> None:
         raise ValueError(f"crash_penalty={values['crash_penalty']!r} must be <= 0")
 
 
-def make_params(cfg: EnvConfig, **overrides: float) -> EnvParams:
-    """Validated EnvParams for `cfg`: DEFAULTS, then the scenario preset, then overrides."""
-    validate_config(cfg)
-    unknown = [k for k in overrides if k not in DEFAULTS]
+def _validated_fields(cfg: EnvConfig, values: dict, changed) -> dict[str, jax.Array]:
+    """The arrays of the `changed` fields of `values` (every field's value), once every
+    value is a number in its range."""
+    unknown = [k for k in changed if k not in DEFAULTS]
     if unknown:
         k = unknown[0]
         raise ValueError(f"unknown env parameter {k!r}{suggest(k, DEFAULTS)}")
-    values = {**DEFAULTS, **SCENARIO_DEFAULTS[cfg.scenario], **overrides}
     for key, value in values.items():
         if isinstance(value, bool) or not isinstance(value, numbers.Real):  # NumPy scalars too
             raise ValueError(f"{key}={value!r} must be a number")
     validate_params(cfg, values)
-    fields = {
-        k: jnp.asarray(v, jnp.int32 if k in _INT_FIELDS else jnp.float32) for k, v in values.items()
-    }
-    return EnvParams(**fields)
+    return {k: jnp.asarray(values[k], jnp.int32 if k in _INT_FIELDS else jnp.float32)
+            for k in changed}  # fmt: skip
+
+
+def make_params(cfg: EnvConfig, **overrides: float) -> EnvParams:
+    """Validated EnvParams for `cfg`: DEFAULTS, then the scenario preset, then overrides."""
+    validate_config(cfg)
+    values = {**DEFAULTS, **SCENARIO_DEFAULTS[cfg.scenario], **overrides}
+    return EnvParams(**_validated_fields(cfg, values, values))
+
+
+def override_params(cfg: EnvConfig, params: EnvParams, **overrides: float) -> EnvParams:
+    """`params` (scalar fields) with some fields replaced, validated as `make_params`
+    validates (e.g. a curriculum level's params with more obstacles)."""
+    now = {k: getattr(params, k).item() for k in DEFAULTS}
+    return params.replace(**_validated_fields(cfg, {**now, **overrides}, overrides))
 
 
 def curriculum_params(params: EnvParams, level: int) -> EnvParams:

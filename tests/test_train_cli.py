@@ -864,6 +864,7 @@ def test_generalisation_table_pairs_the_policies_per_condition(finished, tmp_pat
         assert row["per_seed"][key] == json.loads(json.dumps(run_io.json_safe(want)))
     default = evaluate.evaluate_policy(METHOD, cfg, params, hyper, "pursuit", **kw)
     assert default != row["per_seed"]["pursuit_only"]  # the level reached the env
+    assert row["flags"] == generalise.flags(row, "msmar_minus_pursuit_only")
     a, b = row["per_seed"]["msmar"], row["per_seed"]["pursuit_only"]
     for m in generalise.TABLE_METRICS:
         diff = row["msmar_minus_pursuit_only"][m]
@@ -881,6 +882,8 @@ def test_generalisation_table_pairs_the_policies_per_condition(finished, tmp_pat
     assert md in stdout and "| mixed level 0 / flee | success_rate |" in md
     for bad, needle in ((["--conditions", "mixed/fle"], "evader 'fle' must be one of"),
                         (["--conditions", "mixed/flee/7"], "level must be in [0, 3]"),
+                        (["--conditions", "mixed/flee/n_obstacles=99"],
+                         "n_obstacles=99 must be an integer in [0, 16]"),
                         (["--conditions", "mixed"], "must be SCENARIO/EVADER"),
                         (["--scenario", "mixed"], "leave out --scenario")):  # fmt: skip
         code, err = _cli(["evaluate", str(finished), "--generalisation", *bad])

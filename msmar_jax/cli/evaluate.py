@@ -2,9 +2,10 @@
 [--json]`: a trained run's policy on held-out episodes (the test key stream shared by
 every method), every seed, as a table or as the docs/interfaces.md JSON object.
 
-`msmar evaluate RUN_DIR --generalisation [--conditions S/E[/L] ...] [--out DIR]`: the
-switching policy beside the run's pursuit policy in other scenarios, curriculum levels
-and evaders, no retraining (`runs.generalise`), written as generalisation.md/.csv/.json
+`msmar evaluate RUN_DIR --generalisation [--conditions S/E[/L][/K=V] ...] [--out DIR]`:
+the switching policy beside the run's pursuit policy in other scenarios, curriculum
+levels, evaders and env parameters, no retraining (`runs.generalise`; conditions where
+it is worse than its pursuit policy flagged), written as generalisation.md/.csv/.json
 into DIR (default RUN_DIR) and printed."""
 
 from __future__ import annotations
@@ -48,15 +49,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--generalisation",
         action="store_true",
-        help="MSMAR vs its pursuit policy in cylinders, mixed levels 0-3, dynamic and "
-        "against the advantage and straight evaders (paired), written as files",
+        help="MSMAR vs its pursuit policy in cylinders, mixed levels 0-3, dynamic, against "
+        "every evader in spheres_paper and with 16 obstacles (paired; worse conditions "
+        "flagged), written as files",
     )
     parser.add_argument(
         "--conditions",
         nargs="+",
         default=None,
-        metavar="S/E[/L]",
-        help="with --generalisation: these SCENARIO/EVADER[/LEVEL] conditions instead",
+        metavar="S/E[/L][/K=V]",
+        help="with --generalisation: these SCENARIO/EVADER[/LEVEL][/FIELD=VALUE ...] "
+        "conditions instead (FIELD an EnvParams field, e.g. mixed/flee/3/n_obstacles=16)",
     )
     parser.add_argument(
         "--out", type=pathlib.Path, default=None,
@@ -106,7 +109,6 @@ def run(args) -> int:
 
 
 def _generalisation(args, method, cfg, params, runs, episodes) -> int:
-    import envs
     from msmar_jax.runs import generalise
 
     if (
@@ -123,16 +125,7 @@ def _generalisation(args, method, cfg, params, runs, episodes) -> int:
     conditions = generalise.CONDITIONS
     if args.conditions is not None:
         conditions = tuple(generalise.parse_condition(c) for c in args.conditions)
-    for c in conditions:
-        if c.scenario not in envs.SCENARIOS:
-            raise ValueError(f"--conditions {c.label}: scenario {c.scenario!r} must be one of "
-                             f"{', '.join(envs.SCENARIOS)}")  # fmt: skip
-        if c.evader not in envs.EVADERS:
-            raise ValueError(f"--conditions {c.label}: evader {c.evader!r} must be one of "
-                             f"{', '.join(envs.EVADERS)}")  # fmt: skip
-        if c.level is not None and not 0 <= c.level < len(envs.CURRICULUM):
-            raise ValueError(f"--conditions {c.label}: level must be in "
-                             f"[0, {len(envs.CURRICULUM) - 1}]")  # fmt: skip
+    generalise.check_conditions(cfg, conditions)
     out = args.out or args.run_dir
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: not a folder")

@@ -145,17 +145,22 @@ def evaluate_policy(
     method, cfg, params: dict, hyper, policy: str, *, episodes: int | None = None,
     scenario: str | None = None, evader: str | None = None, stream: str = "test",
     axis: str | None = None, level: int | None = None, outcomes: bool = False,
+    env_overrides: dict | None = None,
 ) -> list[dict]:  # fmt: skip
     """Per-run aggregates of `policy` over `episodes` held-out episodes of `stream`
     (shared by every method and run); `outcomes`: (aggregates, each run's
     `evaluate_stats.seed_outcomes`). `params` {stage: result} and `hyper` (the traced
     values, e.g. the switch's epsilon) have a leading run axis [R]. `level`: the
-    scenario at that curriculum level (envs.CURRICULUM). Episodes run in blocks of
+    scenario at that curriculum level (envs.CURRICULUM); `env_overrides` {EnvParams
+    field: value}, applied after the level (e.g. more obstacles than the last level's,
+    up to the slots). Episodes run in blocks of
     EVAL_BLOCK (memory), each block one compiled call for all runs."""
     if policy not in method.policies:
         raise ValueError(f"policy={policy!r} must be one of {', '.join(method.policies)}")
     env = cfg.eval_env(scenario, evader)
     env_params = env.params if level is None else envs.curriculum_params(env.params, level)
+    if env_overrides:
+        env_params = envs.override_params(env.config, env_params, **env_overrides)
     keys = eval_keys(episodes or cfg.eval_episodes, stream)
     needed = {k: params[k] for k in method.policies[policy].stages}
     one = functools.partial(_policy_episodes, method, cfg, policy, env, env_params,
