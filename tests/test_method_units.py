@@ -409,3 +409,21 @@ def config_path():
     from msmar_jax.cli import DEFAULT_CONFIG
 
     return DEFAULT_CONFIG
+
+
+def test_danger_onsets_are_counted_by_the_policy_that_acted():
+    """Stage 3's log fields (`recovery.observe`): an onset is danger after the step and
+    not before; each is charged to the policy that acted (hand-built four envs)."""
+    from types import SimpleNamespace
+
+    from msmar_jax.methods.msmar import recovery
+
+    def state(danger):
+        return SimpleNamespace(metrics={"danger": jnp.asarray(danger, jnp.float32)})
+
+    before, after = state([0, 0, 1, 0]), state([1, 1, 1, 0])  # envs 0, 1 enter danger
+    switched = jnp.asarray([True, False, True, False])  # env 0 recovery, env 1 pursuit
+    got = recovery.observe(None, before, switched, after)
+    assert float(got["onset_pursuit"]) == 0.25 and float(got["onset_recovery"]) == 0.25
+    got = recovery.observe(None, before, ~switched, state([0, 1, 0, 1]))
+    assert float(got["onset_pursuit"]) == 0.0 and float(got["onset_recovery"]) == 0.5

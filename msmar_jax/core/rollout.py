@@ -210,7 +210,9 @@ class Step:
         (which transitions enter the replay; None: all), extra metrics {name: scalar});
     make_transition(step, hyper, env_params, state, action, stepped) -> ddpg.Transition;
     learner_hyper(hyper) -> (ddpg.Hyper, bc_weight or None): what the updates read;
-    averaged: names of the stepped env metrics also averaged over the chunk.
+    averaged: names of the stepped env metrics also averaged over the chunk;
+    observe(step, state, store, stepped) -> {name: scalar} (or None): metrics of the
+    transition that need both states and the act's `store` (averaged over the chunk).
     `frozen` is what the stage reads but never changes (earlier stages' params); `hyper`
     is the run's traced hyper values; both reach the functions unchanged."""
 
@@ -225,6 +227,7 @@ class Step:
     # update(step, learner, buf, key, hyper, state, stepped) -> (learner, metrics): the
     # learning of one step; None: `ddpg.update_many` with `learner_hyper(hyper)`
     update: Callable | None = None
+    observe: Callable | None = None
 
 
 def step(spec: Step, frozen, hyper, env_params, runner: Runner, _):
@@ -244,6 +247,8 @@ def step(spec: Step, frozen, hyper, env_params, runner: Runner, _):
             spec.ddpg, learner, buf, k_update, ddpg_hyper, bc_weight
         )
     averaged = {k: jnp.mean(stepped.metrics[k]) for k in spec.averaged}
+    if spec.observe is not None:
+        averaged.update(spec.observe(spec, runner.env_state, store, stepped))
     metrics = {**metrics, **episode_metrics(stepped), **extra, **averaged}
     n = runner.env_state.obs.shape[0]
     return Runner(learner, env_state, buf, key, runner.env_steps + n), metrics

@@ -117,6 +117,15 @@ def act(spec, runner, frozen: dict, hyper: dict, env_params, key):
     return action, switched, {"switch_fraction": jnp.mean(switched)}
 
 
+def observe(spec, state, switched, stepped) -> dict:
+    """Danger onsets (an env in danger after the step, not before it; a fresh start is
+    never in danger) per env step, by the policy that acted: pursuit (`onset_pursuit`) or
+    recovery (`onset_recovery`); their sum is the combined agent's onset rate."""
+    onset = (stepped.metrics["danger"] > 0) & (state.metrics["danger"] <= 0)
+    return {"onset_pursuit": jnp.mean(onset & ~switched),
+            "onset_recovery": jnp.mean(onset & switched)}  # fmt: skip
+
+
 def make_transition(spec, hyper: dict, env_params, state, action, stepped):
     cfg, bc = spec.options.cfg, spec.options.bc
     demo = None
@@ -164,7 +173,9 @@ class RecoveryStage(rollout.DDPGStage):
     )  # fmt: skip
     reads: tuple[str, ...] = ("pursuit", "disc")
     summary_key: str | None = None
-    progress: tuple[str, ...] = ("success", "crash", "danger", "switch_fraction")
+    progress: tuple[str, ...] = (
+        "success", "crash", "danger", "switch_fraction", "onset_pursuit", "onset_recovery",
+    )  # fmt: skip
 
     @property
     def traced(self) -> tuple[str, ...]:
@@ -194,7 +205,8 @@ class RecoveryStage(rollout.DDPGStage):
         demo = shield if cfg.recovery_demo == "shield" else None
         options = Options(cfg, demo, shield if cfg.recovery.uses_bc else None)
         spec = rollout.Step(cfg.train_env(), cfg.recovery.ddpg, learn, act, make_transition,
-                            learner_hyper, options, averaged=("danger",))  # fmt: skip
+                            learner_hyper, options, averaged=("danger",),
+                            observe=observe)  # fmt: skip
         return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
 
     def env_params(self, cfg, level):
