@@ -689,6 +689,7 @@ FIXTURES = pathlib.Path(__file__).parent / "fixtures"
 
 INTERVAL_KEYS = ("ci95", "interval")  # derived from the per-seed values, kept out of records
 ADDED = ("trade_off", "calibration")  # the discriminator's held-out report (issue 12)
+ROW_ADDED = ("onset_pursuit", "onset_recovery")  # stage 3's danger onsets by policy (issue 25)
 
 
 def _without_intervals(tree):
@@ -726,12 +727,13 @@ def test_the_restructure_kept_the_numbers(finished):
     timing fields aside) and the same evaluation.json (each seed's aggregates and their
     means; the intervals are derived from them and changed by design in issue 12: rates
     keep theirs in [0, 1]; the discriminator's summary gained its trade-off and
-    calibration) as this run, to 1e-3 relative: a change of behaviour (a wrong target, a
-    different key) moves these numbers by far more."""
+    calibration; stage 3's rows its danger onsets by policy) as this run, to 1e-3
+    relative: a change of behaviour (a wrong target, a different key) moves these
+    numbers by far more."""
     now = _record(finished)
     before = json.loads((FIXTURES / "tiny_before.json").read_text())
     assert len(now["rows"]) == 10
-    _assert_close(now["rows"], before["rows"], "rows")
+    _assert_close(now["rows"], before["rows"], "rows", added=ROW_ADDED)
     _assert_close(_without_intervals(now["evaluation"]), _without_intervals(before["evaluation"]),
                   "evaluation", added=ADDED)  # fmt: skip
     # the rates' intervals stay in [0, 1] (issue 12), recovery_fraction's among them
