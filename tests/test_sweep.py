@@ -109,6 +109,12 @@ def test_stage_sharing_follows_the_keys_each_stage_depends_on():
         sweep_store.signature(METHOD, base, i) for i in range(3)]  # fmt: skip
     # another seed: another training, the same compiled call
     assert sweep_store.identity(METHOD, base, 1, 0) != ids["base"][0]
+    # under "map" a seed's training does not depend on how many seeds share the call
+    # (a run alone vs in a group: tests/test_runs_axis.py); under "vmap" it may
+    wide = _cfg("seeds=5")
+    assert [sweep_store.identity(METHOD, wide, 0, i) for i in range(3)] == ids["base"]
+    vm, vm_wide = _cfg("runs_axis=vmap"), _cfg("runs_axis=vmap", "seeds=5")
+    assert sweep_store.identity(METHOD, vm, 0, 0) != sweep_store.identity(METHOD, vm_wide, 0, 0)
 
 
 def test_static_keys_and_static_facts_split_groups():

@@ -52,9 +52,16 @@ def digest(obj) -> str:
 
 
 def identity(method, cfg, seed: int, upto: int) -> str:
-    """Which training of stage `upto` a run needs: equal for runs that share it."""
+    """Which training of stage `upto` a run needs: equal for runs that share it. Under
+    runs_axis "map" a seed's training is bitwise the same whatever else shares its call
+    (tests/test_runs_axis.py), so the seed count is not part of it: a 4-seed sweep reuses
+    the trainings of an 8-seed reproduction. Under "vmap" the batch width can change the
+    last bits, so there it is."""
     keys = stage_keys(method, upto)
-    items = sorted((k, v) for k, v in flat(cfg).items() if k.split(".")[0] in keys)
+    values = flat(cfg)
+    width_free = values.get("runs_axis") == "map"
+    items = sorted((k, v) for k, v in values.items()
+                   if k.split(".")[0] in keys and not (width_free and k == "seeds"))  # fmt: skip
     return digest([seed, stage_chain(method, upto), items])
 
 
