@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pathlib
 import sys
 
 from msmar_jax.runs import reproduce, run_io, sweep, sweep_store

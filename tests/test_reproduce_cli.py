@@ -152,10 +152,25 @@ def test_a_finished_reproduction_reruns_nothing_and_draws_its_figures(reproduced
             continue
         assert len(ax.get_lines()) == 1 and len(ax.collections) == 1  # mean and its band
         np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), np.nanmean(runs, 0))
+    # the baselines' own curves: each panel's lines are the seeds' mean per chunk of
+    # each method's last stage, primal-dual's lambda last
+    fig = reproduce_figures.baselines_figure(rep)
+    axes = [a for a in fig.axes if a.get_title()]
+    stages = {"msmar": "recovery", "negative_reward": "negative_reward",
+              "primal_dual": "primal_dual"}  # fmt: skip
+    panels = [*reproduce_figures.BASELINE_METRICS, ("lambda", "")]
+    for ax, (metric, _) in zip(axes, panels, strict=True):
+        names = ["primal_dual"] if metric == "lambda" else list(stages)
+        lines = {line.get_label().rsplit(" (n=", 1)[0]: line for line in ax.get_lines()}
+        assert sorted(lines) == sorted(rep.entries[n].label for n in names)
+        for n in names:
+            _, runs = rep.curves(rep.sweep, rep.by_name[n], stages[n], metric)
+            np.testing.assert_allclose(lines[rep.entries[n].label].get_ydata(),
+                                       np.nanmean(runs, 0))  # fmt: skip
     figs = reproduce_figures.write_all(rep)
     names = sorted(p.name for p in figs["files"])
     assert names == ["fig2_cylinders.png", "fig2_spheres_paper.png", "fig3_training.png",
-                     "fig4_ablation.png"]  # fmt: skip
+                     "fig4_ablation.png", "fig5_baselines.png"]  # fmt: skip
     for p in figs["files"]:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     speed = figs["learning_speed"]["entries"]

@@ -3,7 +3,7 @@
 train every run the paper's tables and figures need (shared stages, grouped compiles:
 `runs.reproduce`; sharded over every device by default), evaluate them on the shared
 held-out test keys, and write table1/table2 (.md/.csv/.json), fig2_*/fig3_training/
-fig4_ablation (.png), claims.md/.json (the paper's claims judged on the tables built
+fig4_ablation/fig5_baselines (.png), claims.md/.json (the paper's claims judged on the tables built
 so far: `runs.reproduce_claims`) and reproduce.json into --out. Re-running the same
 command skips finished runs and resumes unfinished ones."""
 

@@ -8,6 +8,10 @@
   reward and capture rate per chunk, the discriminator's fitting loss, and the
   recovery stage's env reward of the combined agent and danger-step fraction.
 - fig4_ablation.png: the recovery-stage curves of the ablations (paper Figure 4).
+- fig5_baselines.png: the trained baselines' own curves (no figure in the paper): per
+  chunk of each method's last stage (after the shared stage 1), the capture, crash and
+  danger-step rates of negative reward and primal-dual beside MSMAR's combined agent,
+  and primal-dual's multiplier lambda, so a reader can see each baseline learned.
 
 Learning speed (the paper's "attention learns faster"): per seed, the area under the
 recovery-stage danger-step-fraction curve over the learning chunks (lower is safer
@@ -78,6 +82,41 @@ def ablation_figure(rep):
                        "ylabel": ylabel, "series": series,
                        **({"bounds": (0.0, 1.0)} if metric in RATE_CURVES else {})})  # fmt: skip
     return rp.curves_figure(panels, "Recovery-stage learning of the ablations (paper Figure 4)")
+
+
+BASELINE_METRICS = (
+    ("success", "capture rate"),
+    ("crash", "crash rate"),
+    ("danger", "danger-step fraction"),
+)
+
+
+def baselines_figure(rep):
+    """The trained baselines' last-stage curves beside MSMAR's stage 3 (Table 2's rows
+    that train after stage 1), with primal-dual's lambda."""
+    names = [n for n in ("msmar", "negative_reward", "primal_dual") if n in rep.by_name]
+
+    def last_stage(n):
+        return rep.sweep.methods[rep.by_name[n].index].stages[-1].name
+
+    panels = []
+    for metric, ylabel in BASELINE_METRICS:
+        series = {}
+        for n in names:
+            s = _series(rep, n, last_stage(n), metric)
+            if s is not None:
+                series[rep.entries[n].label] = s
+        if len(series) > ("msmar" in names):  # a baseline's curve, not MSMAR's alone
+            panels.append({"title": ylabel, "xlabel": "env steps per run (after stage 1)",
+                           "ylabel": ylabel, "series": series, "bounds": (0.0, 1.0)})  # fmt: skip
+    if "primal_dual" in names:
+        s = _series(rep, "primal_dual", last_stage("primal_dual"), "lambda")
+        if s is not None:
+            panels.append({"title": "primal-dual: lambda", "xlabel": "env steps per run",
+                           "ylabel": "Lagrange multiplier",
+                           "series": {rep.entries["primal_dual"].label: s}})  # fmt: skip
+    return rp.curves_figure(panels, "Trained baselines against MSMAR's stage 3") if (
+        panels) else None  # fmt: skip
 
 
 def learning_speed(rep) -> dict:
@@ -166,6 +205,9 @@ def write_all(rep) -> dict:
     "fig2_episodes": {scenario: episode}}."""
     files = [rp.save(training_figure(rep), rep.out / "fig3_training.png"),
              rp.save(ablation_figure(rep), rep.out / "fig4_ablation.png")]  # fmt: skip
+    baselines = baselines_figure(rep)
+    if baselines is not None:
+        files.append(rp.save(baselines, rep.out / "fig5_baselines.png"))
     episodes = {}
     for scenario, fig, episode in trajectory_figures(rep):
         files.append(rp.save(fig, rep.out / f"fig2_{scenario}.png"))
