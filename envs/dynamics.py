@@ -32,6 +32,9 @@ N_MANOEUVRES = len(MANOEUVRES)
 # (about 8-13 ns and 30 ns an element here, against 0.3 ns for a multiply-add); these
 # polynomial forms vectorise and fuse. Accuracy against float64: sin/cos <= 1e-7 abs
 # (about 1.5 ulp) for |x| < 1e4, arccos <= 4.3e-7 abs (within 2 ulp of pi).
+# Both are jitted: an env step calls them hundreds of times (sub-steps, candidates,
+# look-ahead), and a nested jit is traced once per input shape instead of at every call
+# (XLA inlines it: the compiled program and its numbers are unchanged; docs/performance.md).
 _TWO_OVER_PI = 2.0 / math.pi
 _PIO2 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)  # Cody-Waite pi/2
 _SIN = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)  # Cephes sinf on |r| <= pi/4
@@ -42,6 +45,7 @@ _ACOS = (  # Abramowitz-Stegun 4.4.46: acos(x) = sqrt(1 - x) p(x) on [0, 1], |er
 )  # fmt: skip
 
 
+@jax.jit
 def sin_cos(x) -> tuple[jax.Array, jax.Array]:
     """(sin x, cos x) in float32, x [rad]: reduction by multiples k of pi/2 (three-part
     Cody-Waite, exact for |k| < 2^16), minimax polynomials on [-pi/4, pi/4], then the
@@ -59,6 +63,7 @@ def sin_cos(x) -> tuple[jax.Array, jax.Array]:
     return jnp.where(q >= 2, -sin, sin), jnp.where((q == 1) | (q == 2), -cos, cos)
 
 
+@jax.jit
 def arccos(x) -> jax.Array:
     """arccos x [rad] in float32 for x in [-1, 1] (A-S 4.4.46, pi - acos(-x) for x < 0)."""
     x = jnp.asarray(x, jnp.float32)

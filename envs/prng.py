@@ -30,8 +30,12 @@ def _rotl(x: jax.Array, d: int) -> jax.Array:
 
 def threefry2x32(k1, k2, x1, x2) -> tuple[jax.Array, jax.Array]:
     """The Threefry-2x32 hash (20 rounds) of counters (x1, x2) under key (k1, k2); all
-    uint32, broadcasting. Equal to JAX's `threefry2x32_p`."""
-    k1, k2, x1, x2 = (jnp.asarray(a, jnp.uint32) for a in (k1, k2, x1, x2))
+    uint32 (Python ints up to 2^32 - 1), broadcasting. Equal to JAX's `threefry2x32_p`."""
+    return _threefry2x32(*(jnp.asarray(a, jnp.uint32) for a in (k1, k2, x1, x2)))
+
+
+@jax.jit  # traced once per input shape, not at each of an env step's ~150 calls (inlined)
+def _threefry2x32(k1, k2, x1, x2) -> tuple[jax.Array, jax.Array]:
     ks = (k1, k2, k1 ^ k2 ^ _PARITY)
     x1, x2 = x1 + ks[0], x2 + ks[1]
     for group in range(5):
