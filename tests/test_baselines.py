@@ -14,7 +14,7 @@ import pytest
 
 import envs
 from msmar_jax import methods
-from msmar_jax.core import ddpg
+from msmar_jax.core import ddpg, replay
 from msmar_jax.methods import from_pursuit
 from msmar_jax.methods.negative_reward import NegativeRewardConfig
 from msmar_jax.runs import config, sweep_store
@@ -79,6 +79,47 @@ def test_the_baseline_starts_exactly_as_the_pursuit_policy():
     loss = lambda p: jnp.sum(cfg.baseline.ddpg.actor().apply(p, obs))  # noqa: E731
     g = jax.grad(loss)(start)["params"]["MLP_0"]["Dense_0"]["kernel"]
     assert float(jnp.abs(g[envs.EGO_SIZE :]).sum()) > 0
+
+
+@pytest.mark.parametrize("name", ["negative_reward", "primal_dual"])
+def test_only_the_critics_learn_until_the_critic_warmup_ends(name):
+    # small shapes; the oracle is the params themselves (unchanged, or every leaf changed)
+    cfg = _cfg(f"method={name}", "baseline.ddpg.actor_hidden=[16]",
+               "pursuit.actor_hidden=[16]", "baseline.ddpg.critic_hidden=[16]",
+               "baseline.ddpg.batch_size=8", "baseline.critic_warmup_chunks=2",
+               "chunk_steps=3")  # fmt: skip
+    stage, b = methods.get(name).stages[1], cfg.baseline.ddpg
+    hyper = {name: stage.hyper(cfg)}
+    n, size = b.envs_per_seed, cfg.train_env().observation_size
+    k = jax.random.split(jax.random.PRNGKey(1), 5)
+    learner = ddpg.init_ddpg(k[0], b, size)
+    if stage.objective.init_learner is not None:
+        learner = stage.objective.init_learner(cfg, k[1], learner)
+    obs = jax.random.normal(k[2], (n, size))
+    item = ddpg.Transition(obs=obs, action=jax.random.uniform(k[3], (n, 3)),
+                           reward=jax.random.normal(k[4], (n,)), next_obs=obs,
+                           terminated=jnp.zeros(n), cost=jnp.ones(n) if name == "primal_dual"
+                           else None)  # fmt: skip
+    buf = replay.add(replay.init_replay(jax.tree.map(lambda a: a[0], item), 64), item)
+    spec = types.SimpleNamespace(ddpg=b)
+    stepped = types.SimpleNamespace(metrics={"g": jnp.zeros(n)}, done=jnp.zeros(n, bool))
+    obj = stage.objective
+    updated = lambda lr, u: (lr.replace(ddpg=lr.ddpg.replace(updates=u)) if name == "primal_dual"
+                             else lr.replace(updates=u))  # fmt: skip  # noqa: E731
+    learn = jax.jit(lambda u: from_pursuit.critic_first(
+        stage, cfg, spec, updated(learner, u), buf, k[1], hyper, None, stepped)[0])  # fmt: skip
+    critic = lambda lr: lr.ddpg.critic_params if name == "primal_dual" else lr.critic_params  # noqa: E731
+
+    def changed(a, b):
+        return [not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b),
+                                                       strict=True)]  # fmt: skip
+
+    before, last = learn(jnp.int32(2 * 3 - 1)), learn(jnp.int32(2 * 3))  # 2 chunks x 3 steps
+    assert not any(changed(obj.actor_of(before), obj.actor_of(learner)))
+    assert all(changed(critic(before), critic(learner)))
+    assert all(changed(obj.actor_of(last), obj.actor_of(learner)))
+    with pytest.raises(config.ConfigError, match="baseline.critic_warmup_chunks=144 must be below"):
+        _cfg(f"method={name}", "baseline.critic_warmup_chunks=144")
 
 
 def test_the_baselines_get_msmars_stage_two_and_three_env_steps():

@@ -75,6 +75,9 @@ batch_size = 16
 buffer_capacity = 512
 envs_per_seed = 4
 
+[baseline]
+critic_warmup_chunks = 1
+
 [baseline.ddpg]  # the trained baselines' learner (msmar reproduce)
 actor_hidden = [16]
 critic_hidden = [16]

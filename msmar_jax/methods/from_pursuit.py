@@ -8,8 +8,13 @@ learner's shapes: the attention encoder over the obstacle slots), the pursuit ac
 ego features only. `warm_start` copies the pursuit actor's layers into the baseline
 actor and zeroes the first layer's weights on the encoder's features, so the baseline
 acts exactly as the pursuit policy at its first step and learns to use the obstacles
-from there (the encoder gets gradients through those rows). The critic starts fresh.
+from there (the encoder gets gradients through those rows). The critics start fresh.
 The warm-up chunks act with that policy plus exploration noise and fill the replay.
+
+Critic first: for the first `baseline.critic_warmup_chunks` learning chunks only the
+critics learn (the actor's learning rate is 0), so the warm-started actor is not pulled
+by a fresh critic's arbitrary gradients (with 0, the first learning chunks crashed in
+nearly every episode: docs/method.md 3.6). The env steps stay MSMAR's.
 """
 
 from __future__ import annotations
@@ -35,6 +40,10 @@ class BaselineConfig:
     the pursuit actor's (the warm start copies its layers)."""
 
     ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
+    critic_warmup_chunks: int = 10
+
+    def __post_init__(self):
+        checks.int_in(self, 0, checks.CHUNKS, "critic_warmup_chunks")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +104,7 @@ class Objective:
     update: Callable | None = None
     init_learner: Callable | None = None
     actor_of: Callable = lambda learner: learner.actor_params
+    updates_of: Callable = lambda learner: learner.updates
     with_actor: Callable = lambda learner, p: learner.replace(actor_params=p,
                                                                target_actor_params=p)  # fmt: skip
     report: Callable | None = None  # extra per-run row fields (learner [R]) -> dict
@@ -112,6 +122,21 @@ def act(spec, runner, frozen, hyper, env_params, key):
 def make_transition(spec, hyper, env_params, state, action, stepped):
     stage, cfg = spec.options
     return stage.objective.transition(cfg, hyper[stage.name], state, action, stepped)
+
+
+def critic_first(stage, cfg, spec, learner, buf, key, hyper, state, stepped):
+    """One env step's learning with the actor's learning rate set to 0 until the learner
+    has made `critic_warmup_chunks` chunks of updates (traced: one compiled chunk), then
+    the objective's update (None: DDPG on the reward)."""
+    b = cfg.baseline
+    start = b.critic_warmup_chunks * cfg.chunk_steps * b.ddpg.updates_per_step
+    on = (stage.objective.updates_of(learner) >= start).astype(jnp.float32)
+    h = hyper[stage.name]
+    h = h.replace(ddpg=h.ddpg.replace(actor_lr=h.ddpg.actor_lr * on))
+    hyper = {**hyper, stage.name: h}
+    if stage.objective.update is not None:
+        return stage.objective.update(spec, learner, buf, key, hyper, state, stepped)
+    return ddpg.update_many(spec.ddpg, learner, buf, key, h.ddpg)
 
 
 def _warm_then_chunk(stage, spec, steps, runner, frozen, hyper, env_params):
@@ -165,7 +190,7 @@ class FromPursuitStage(rollout.DDPGStage):
     def chunk(self, cfg, learn: bool):
         spec = rollout.Step(cfg.train_env(), cfg.baseline.ddpg, learn, act, make_transition,
                             self._learner_hyper, options=(self, cfg), averaged=("danger",),
-                            update=self.objective.update)  # fmt: skip
+                            update=functools.partial(critic_first, self, cfg))  # fmt: skip
         if learn:
             return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
         return functools.partial(_warm_then_chunk, self, spec, cfg.chunk_steps)
@@ -229,3 +254,9 @@ def check_config(cfg) -> None:
             f"pursuit.actor_hidden={list(cfg.pursuit.actor_hidden)} (it starts from that actor)"
         )
     checks.int_in(b, 1, checks.ENVS, "envs_per_seed")
+    learn = budget_chunks(cfg, b.envs_per_seed) - cfg.recovery_warmup_chunks
+    if cfg.baseline.critic_warmup_chunks >= max(learn, 1):
+        raise ValueError(
+            f"baseline.critic_warmup_chunks={cfg.baseline.critic_warmup_chunks} must be below "
+            f"the baseline's {learn} learning chunks (the actor would never learn)"
+        )

@@ -107,6 +107,7 @@ STAGE = from_pursuit.FromPursuitStage(
         update=update,
         init_learner=init_learner,
         actor_of=lambda learner: learner.ddpg.actor_params,
+        updates_of=lambda learner: learner.ddpg.updates,
         with_actor=_with_actor,
         report=_report,
     ),  # fmt: skip
