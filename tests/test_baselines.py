@@ -104,8 +104,11 @@ def test_only_the_critics_learn_until_the_critic_warmup_ends(name):
     spec = types.SimpleNamespace(ddpg=b)
     stepped = types.SimpleNamespace(metrics={"g": jnp.zeros(n)}, done=jnp.zeros(n, bool))
     obj = stage.objective
-    updated = lambda lr, u: (lr.replace(ddpg=lr.ddpg.replace(updates=u)) if name == "primal_dual"
-                             else lr.replace(updates=u))  # fmt: skip  # noqa: E731
+
+    def updated(lr, u):
+        return lr.replace(ddpg=lr.ddpg.replace(updates=u)) if name == "primal_dual" else \
+            lr.replace(updates=u)  # fmt: skip
+
     learn = jax.jit(lambda u: from_pursuit.critic_first(
         stage, cfg, spec, updated(learner, u), buf, k[1], hyper, None, stepped)[0])  # fmt: skip
     critic = lambda lr: lr.ddpg.critic_params if name == "primal_dual" else lr.critic_params  # noqa: E731
