@@ -125,6 +125,17 @@ def test_only_the_critics_learn_until_the_critic_warmup_ends(name):
         _cfg(f"method={name}", "baseline.critic_warmup_chunks=144")
 
 
+def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
+    # the oracle: the reproduction's committed stage results, stored before the key existed
+    store = CONFIG.parents[1] / "results" / "reproduce_full" / "results"
+    for name in ("negative_reward", "primal_dual"):
+        for sets, found in (((), 8), (("baseline.critic_warmup_chunks=10",), 0)):
+            cfg = _cfg(f"method={name}", *sets)
+            ids = [sweep_store.identity(methods.get(name), cfg, s, 1) for s in range(8)]
+            assert sum((store / name / f"{i}.msgpack").is_file() for i in ids) == found
+    assert "baseline.critic_warmup_chunks" not in sweep_store.flat(_cfg())
+
+
 def test_the_baselines_get_msmars_stage_two_and_three_env_steps():
     cfg = _cfg()
     disc = 4 * 64 * 1000  # levels x rollout envs x rollout steps

@@ -11,10 +11,11 @@ acts exactly as the pursuit policy at its first step and learns to use the obsta
 from there (the encoder gets gradients through those rows). The critics start fresh.
 The warm-up chunks act with that policy plus exploration noise and fill the replay.
 
-Critic first: for the first `baseline.critic_warmup_chunks` learning chunks only the
-critics learn (the actor's learning rate is 0), so the warm-started actor is not pulled
-by a fresh critic's arbitrary gradients (with 0, the first learning chunks crashed in
-nearly every episode: docs/method.md 3.6). The env steps stay MSMAR's.
+Critic first (an option, off by default as in the spec): for the first
+`baseline.critic_warmup_chunks` learning chunks only the critics learn (the actor's
+learning rate is 0). It was meant to keep a fresh critic from wrecking the warm start
+(with 0 the first learning chunks crash in nearly every episode); at 10 the collapse
+only moved to where the actor starts (docs/method.md 3.6). The env steps stay MSMAR's.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class BaselineConfig:
     the pursuit actor's (the warm start copies its layers)."""
 
     ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
-    critic_warmup_chunks: int = 10
+    critic_warmup_chunks: int = 0
 
     def __post_init__(self):
         checks.int_in(self, 0, checks.CHUNKS, "critic_warmup_chunks")

@@ -17,8 +17,16 @@ from msmar_jax.runs import config, run_io, spec
 # ----------------------------------------------------- identities and signatures
 
 
+# Keys added after trainings were stored, each with the value at which the code acts as
+# it did before the key existed: at that value `flat` leaves the key out, so the
+# identities and evaluation keys of what was stored before stay valid (a committed
+# reproduction is not retrained because a new option appeared).
+NEUTRAL = {"baseline.critic_warmup_chunks": 0}
+
+
 def flat(cfg) -> dict:
-    """The config as {dotted key: value} (lists as tuples)."""
+    """The config as {dotted key: value} (lists as tuples), without a `NEUTRAL` key at its
+    neutral value."""
 
     def walk(d, prefix=""):
         for k, v in d.items():
@@ -27,7 +35,7 @@ def flat(cfg) -> dict:
             else:
                 yield f"{prefix}{k}", tuple(v) if isinstance(v, list) else v
 
-    return dict(walk(config.to_dict(cfg)))
+    return {k: v for k, v in walk(config.to_dict(cfg)) if k not in NEUTRAL or NEUTRAL[k] != v}
 
 
 def _under(key: str, tables) -> bool:
