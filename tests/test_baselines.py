@@ -14,7 +14,7 @@ import pytest
 
 import envs
 from msmar_jax import methods
-from msmar_jax.core import ddpg, replay
+from msmar_jax.core import ddpg, lagrangian, replay
 from msmar_jax.methods import from_pursuit
 from msmar_jax.methods.negative_reward import NegativeRewardConfig
 from msmar_jax.runs import config, sweep_store
@@ -81,13 +81,13 @@ def test_the_baseline_starts_exactly_as_the_pursuit_policy():
     assert float(jnp.abs(g[envs.EGO_SIZE :]).sum()) > 0
 
 
-@pytest.mark.parametrize("name", ["negative_reward", "primal_dual"])
-def test_only_the_critics_learn_until_the_critic_warmup_ends(name):
-    # small shapes; the oracle is the params themselves (unchanged, or every leaf changed)
+def _one_step(name, *sets):
+    """A baseline stage's learning of one env step (`from_pursuit.critic_first`) at small
+    shapes on a replay of random transitions: (stage, cfg, hyper, learner, buf, learn)
+    with learn(learner, frozen) the jitted step's learner."""
     cfg = _cfg(f"method={name}", "baseline.ddpg.actor_hidden=[16]",
                "pursuit.actor_hidden=[16]", "baseline.ddpg.critic_hidden=[16]",
-               "baseline.ddpg.batch_size=8", "baseline.critic_warmup_chunks=2",
-               "chunk_steps=3")  # fmt: skip
+               "baseline.ddpg.batch_size=8", "chunk_steps=3", *sets)  # fmt: skip
     stage, b = methods.get(name).stages[1], cfg.baseline.ddpg
     hyper = {name: stage.hyper(cfg)}
     n, size = b.envs_per_seed, cfg.train_env().observation_size
@@ -103,26 +103,70 @@ def test_only_the_critics_learn_until_the_critic_warmup_ends(name):
     buf = replay.add(replay.init_replay(jax.tree.map(lambda a: a[0], item), 64), item)
     spec = types.SimpleNamespace(ddpg=b)
     stepped = types.SimpleNamespace(metrics={"g": jnp.zeros(n)}, done=jnp.zeros(n, bool))
+    learn = jax.jit(lambda lr, frozen: from_pursuit.critic_first(
+        stage, cfg, spec, lr, buf, k[1], hyper, None, stepped, frozen))  # fmt: skip
+    return stage, cfg, hyper, learner, buf, learn
+
+
+def _with_updates(name, learner, u):
+    if name == "primal_dual":
+        return learner.replace(ddpg=learner.ddpg.replace(updates=u))
+    return learner.replace(updates=u)
+
+
+def _changed(a, b):
+    return [not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b),
+                                                   strict=True)]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["negative_reward", "primal_dual"])
+def test_only_the_critics_learn_until_the_critic_warmup_ends(name):
+    # small shapes; the oracle is the params themselves (unchanged, or every leaf changed)
+    stage, cfg, _, learner, _, learn = _one_step(name, "baseline.critic_warmup_chunks=2")
     obj = stage.objective
-
-    def updated(lr, u):
-        return lr.replace(ddpg=lr.ddpg.replace(updates=u)) if name == "primal_dual" else \
-            lr.replace(updates=u)  # fmt: skip
-
-    learn = jax.jit(lambda u: from_pursuit.critic_first(
-        stage, cfg, spec, updated(learner, u), buf, k[1], hyper, None, stepped)[0])  # fmt: skip
     critic = lambda lr: lr.ddpg.critic_params if name == "primal_dual" else lr.critic_params  # noqa: E731
-
-    def changed(a, b):
-        return [not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b),
-                                                       strict=True)]  # fmt: skip
-
-    before, last = learn(jnp.int32(2 * 3 - 1)), learn(jnp.int32(2 * 3))  # 2 chunks x 3 steps
-    assert not any(changed(obj.actor_of(before), obj.actor_of(learner)))
-    assert all(changed(critic(before), critic(learner)))
-    assert all(changed(obj.actor_of(last), obj.actor_of(learner)))
+    before = learn(_with_updates(name, learner, jnp.int32(2 * 3 - 1)), {})[0]  # 2 chunks x 3
+    last = learn(_with_updates(name, learner, jnp.int32(2 * 3)), {})[0]
+    assert not any(_changed(obj.actor_of(before), obj.actor_of(learner)))
+    assert all(_changed(critic(before), critic(learner)))
+    assert all(_changed(obj.actor_of(last), obj.actor_of(learner)))
     with pytest.raises(config.ConfigError, match="baseline.critic_warmup_chunks=144 must be below"):
         _cfg(f"method={name}", "baseline.critic_warmup_chunks=144")
+
+
+@pytest.mark.parametrize("name", ["negative_reward", "primal_dual"])
+def test_the_anchor_clones_the_frozen_pursuit_actor_on_the_sampled_states(name):
+    # the oracle: the core update called by hand on the same sampled batch with the
+    # pursuit actor's actions as its demo actions and the anchor weight as the bc weight
+    stage, cfg, hyper, learner, buf, learn = _one_step(name, "baseline.anchor_weight=2.5")
+    assert stage.static(cfg) == (("baseline.uses_anchor", True),)
+    assert stage.static(_cfg(f"method={name}")) == ()  # off: the stored identities' facts
+    size = cfg.train_env().observation_size
+    pursuit = cfg.pursuit.actor().init(jax.random.PRNGKey(7), jnp.zeros((1, size)))
+    got, metrics = learn(learner, {"pursuit": pursuit})
+    h, b = hyper[name], cfg.baseline.ddpg
+    key = jax.random.split(jax.random.split(jax.random.PRNGKey(1), 5)[1], 1)[0]  # update 0's
+    batch = replay.sample(buf, key, b.batch_size)
+    assert batch.demo_action is None  # the replay holds no demo actions: sampled states' only
+    demo = cfg.pursuit.actor().apply(pursuit, batch.obs)
+    batch = batch.replace(demo_action=demo)
+    if name == "primal_dual":
+        cost = jnp.zeros(b.envs_per_seed)
+        dual = lagrangian.dual_step(learner, cost, jnp.zeros(b.envs_per_seed, bool), h)
+        want, _ = lagrangian.update(b, dual, batch, h, h.anchor_weight)
+    else:
+        want, _ = ddpg.update(b, learner, batch, h.ddpg, h.anchor_weight)
+    obj = stage.objective
+    for x, y in zip(jax.tree.leaves(obj.actor_of(got)), jax.tree.leaves(obj.actor_of(want)),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+    assert float(metrics["bc_loss"]) == pytest.approx(
+        float(jnp.mean((cfg.baseline.ddpg.actor().apply(obj.actor_of(learner), batch.obs)
+                        - demo) ** 2)), rel=1e-5)  # fmt: skip
+    # without the anchor the same step moves the actor elsewhere
+    _, _, _, _, _, plain = _one_step(name)
+    other = obj.actor_of(plain(learner, {})[0])
+    assert any(_changed(other, obj.actor_of(got)))
 
 
 def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
@@ -155,7 +199,9 @@ def test_the_baselines_get_msmars_stage_two_and_three_env_steps():
 def test_negative_reward_is_r_minus_kappa_clamped_g():
     from msmar_jax.methods import negative_reward
 
-    hyper = negative_reward.NegativeRewardHyper(ddpg.Hyper.make(), jnp.float32(2.5))
+    hyper = negative_reward.NegativeRewardHyper(
+        ddpg.Hyper.make(), jnp.float32(2.5), jnp.float32(0.0)
+    )  # kappa, anchor weight
     r = np.array([0.3, -1.0, 0.7, 0.0], np.float32)
     g = np.array([-0.4, 0.2, 1.3, 0.0], np.float32)
     stepped = types.SimpleNamespace(reward=jnp.asarray(r), metrics={"g": jnp.asarray(g)})

@@ -173,13 +173,18 @@ def actor_loss(
     is traced, so runs with different weights share one compiled update."""
     pi = actor.apply(actor_params, batch.obs)
     q = critic.apply(critic_params, batch.obs, pi)
-    loss = -jnp.mean(q)
-    metrics = {}
-    if bc_weight is not None and batch.demo_action is not None:
-        bc = jnp.mean((pi - batch.demo_action) ** 2)
-        loss = loss + bc_weight * jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) * bc
-        metrics["bc_loss"] = bc
+    loss, metrics = with_bc(-jnp.mean(q), q, pi, batch, bc_weight)
     return loss, {"actor_loss": loss, **metrics}
+
+
+def with_bc(loss, q, pi, batch: Transition, bc_weight) -> tuple[jax.Array, Metrics]:
+    """`loss` plus the behaviour-cloning term bc_weight |Q| mean (pi - a_demo)^2 where the
+    batch has demo actions and a weight is given (else `loss` as it is); |Q| = mean |q|
+    (the actor's objective per sample), held constant."""
+    if bc_weight is None or batch.demo_action is None:
+        return loss, {}
+    bc = jnp.mean((pi - batch.demo_action) ** 2)
+    return loss + bc_weight * jax.lax.stop_gradient(jnp.mean(jnp.abs(q))) * bc, {"bc_loss": bc}
 
 
 def apply_gradients(cfg: DDPGConfig, params, opt_state, grads, lr):
@@ -235,15 +240,22 @@ def explore(key: jax.Array, action: jax.Array, noise_std: jax.Array) -> jax.Arra
     return jnp.clip(action + noise_std * jax.random.normal(key, action.shape), -1.0, 1.0)
 
 
-def _sampled_update(cfg: DDPGConfig, buf, hyper: Hyper, bc_weight, learner, key):
+def sample(cfg: DDPGConfig, buf, key, demo=None) -> Transition:
+    """A batch of the replay `buf`; `demo` (obs [B, OBS] -> actions [B, 3], or None): the
+    demonstrator whose actions at the sampled states become the batch's demo actions."""
     batch = replay.sample(buf, key, cfg.batch_size)
-    return update(cfg, learner, batch, hyper, bc_weight)
+    return batch if demo is None else batch.replace(demo_action=demo(batch.obs))
 
 
-def update_many(cfg: DDPGConfig, learner: DDPGState, buf, key, hyper: Hyper, bc_weight=None):
-    """cfg.updates_per_step DDPG updates on fresh samples of the replay `buf`; metrics
-    averaged."""
-    one = functools.partial(_sampled_update, cfg, buf, hyper, bc_weight)
+def _sampled_update(cfg: DDPGConfig, buf, hyper: Hyper, bc_weight, demo, learner, key):
+    return update(cfg, learner, sample(cfg, buf, key, demo), hyper, bc_weight)
+
+
+def update_many(cfg: DDPGConfig, learner: DDPGState, buf, key, hyper: Hyper, bc_weight=None,
+                demo=None):  # fmt: skip
+    """cfg.updates_per_step DDPG updates on fresh samples of the replay `buf` (`demo`: see
+    :func:`sample`); metrics averaged."""
+    one = functools.partial(_sampled_update, cfg, buf, hyper, bc_weight, demo)
     learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, cfg.updates_per_step))
     return learner, jax.tree.map(jnp.mean, metrics)
 

@@ -112,9 +112,11 @@ def cost_critic_loss(
 
 def actor_loss(
     actor_params, critic_params, cost_params, lam, batch: ddpg.Transition, *,
-    actor: Actor, critic: Critic,
+    actor: Actor, critic: Critic, bc_weight: jax.Array | None = None,
 ) -> tuple[jax.Array, Metrics]:  # fmt: skip
-    """-mean(Q_r(s, pi(s)) - lam Q_c(s, pi(s))) / (1 + lam), lam held constant.
+    """-mean(Q_r(s, pi(s)) - lam Q_c(s, pi(s))) / (1 + lam), lam held constant; with demo
+    actions in the batch and a bc_weight, plus `ddpg.with_bc`'s term (its scale: the mean
+    |.| of the per-sample objective (Q_r - lam Q_c) / (1 + lam)).
 
     The 1 / (1 + lam) factor (as in the Lagrangian baselines of Safety Gym and OmniSafe)
     keeps the size of the actor's gradient bounded as lambda grows: the loss is a convex
@@ -125,16 +127,18 @@ def actor_loss(
     q = critic.apply(critic_params, batch.obs, pi)
     qc = critic.apply(cost_params, batch.obs, pi)
     loss = -jnp.mean(q - lam * qc) / (1.0 + lam)
-    return loss, {"actor_loss": loss}
+    loss, metrics = ddpg.with_bc(loss, (q - lam * qc) / (1.0 + lam), pi, batch, bc_weight)
+    return loss, {"actor_loss": loss, **metrics}
 
 
 def update(
     cfg: ddpg.DDPGConfig, state: LagrangianState, batch: ddpg.Transition,
-    hyper: LagrangianHyper,
+    hyper: LagrangianHyper, bc_weight: jax.Array | None = None,
 ) -> tuple[LagrangianState, Metrics]:  # fmt: skip
     """One reward-critic step (gamma, critic_lr), one cost-critic step (cost_gamma,
     critic_lr), one actor step on the Lagrangian loss with the updated critics
-    (actor_lr), then Polyak averaging (tau) of the actor's and both critics' targets."""
+    (actor_lr; `bc_weight`: see :func:`actor_loss`), then Polyak averaging (tau) of the
+    actor's and both critics' targets."""
     if batch.cost is None:
         raise ValueError("the Lagrangian update needs a batch with a cost (Transition.cost)")
     chex.assert_shape([batch.reward, batch.cost], (cfg.batch_size,))
@@ -155,8 +159,9 @@ def update(
         cfg, state.cost_critic_params, state.cost_critic_opt_state, c_grads, h.critic_lr
     )
     a_grads, a_metrics = jax.grad(actor_loss, has_aux=True)(
-        d.actor_params, critic_params, cost_params, state.lam, batch, actor=actor, critic=critic
-    )
+        d.actor_params, critic_params, cost_params, state.lam, batch, actor=actor,
+        critic=critic, bc_weight=bc_weight,
+    )  # fmt: skip
     actor_params, actor_opt = ddpg.apply_gradients(
         cfg, d.actor_params, d.actor_opt_state, a_grads, h.actor_lr
     )
@@ -180,18 +185,18 @@ def update(
     return state, {**r_metrics, **c_metrics, **a_metrics, "lambda": state.lam}
 
 
-def _sampled_update(cfg: ddpg.DDPGConfig, buf, hyper: LagrangianHyper, state, key):
-    batch = replay.sample(buf, key, cfg.batch_size)
-    return update(cfg, state, batch, hyper)
+def _sampled_update(cfg: ddpg.DDPGConfig, buf, hyper: LagrangianHyper, bc_weight, demo, state,
+                    key):  # fmt: skip
+    return update(cfg, state, ddpg.sample(cfg, buf, key, demo), hyper, bc_weight)
 
 
 def update_many(
     cfg: ddpg.DDPGConfig, state: LagrangianState, buf: replay.ReplayState, key: jax.Array,
-    hyper: LagrangianHyper,
+    hyper: LagrangianHyper, bc_weight: jax.Array | None = None, demo=None,
 ) -> tuple[LagrangianState, Metrics]:  # fmt: skip
     """cfg.updates_per_step updates on fresh samples of the replay `buf` (its items are
-    Transitions with a cost); metrics averaged."""
-    one = functools.partial(_sampled_update, cfg, buf, hyper)
+    Transitions with a cost; `demo`: see `ddpg.sample`); metrics averaged."""
+    one = functools.partial(_sampled_update, cfg, buf, hyper, bc_weight, demo)
     state, metrics = jax.lax.scan(one, state, jax.random.split(key, cfg.updates_per_step))
     return state, jax.tree.map(jnp.mean, metrics)
 

@@ -224,8 +224,8 @@ class Step:
     learner_hyper: Callable
     options: object = None  # stage-specific static values (policies, networks, configs)
     averaged: tuple[str, ...] = ()  # env metrics of the stepped state averaged per chunk
-    # update(step, learner, buf, key, hyper, state, stepped) -> (learner, metrics): the
-    # learning of one step; None: `ddpg.update_many` with `learner_hyper(hyper)`
+    # update(step, learner, buf, key, hyper, state, stepped, frozen) -> (learner, metrics):
+    # the learning of one step; None: `ddpg.update_many` with `learner_hyper(hyper)`
     update: Callable | None = None
     observe: Callable | None = None
 
@@ -240,7 +240,7 @@ def step(spec: Step, frozen, hyper, env_params, runner: Runner, _):
     learner, metrics = runner.learner, {}
     if spec.learn and spec.update is not None:
         learner, metrics = spec.update(spec, learner, buf, k_update, hyper, runner.env_state,
-                                       stepped)  # fmt: skip
+                                       stepped, frozen)  # fmt: skip
     elif spec.learn:
         ddpg_hyper, bc_weight = spec.learner_hyper(hyper)
         learner, metrics = ddpg.update_many(

@@ -42,9 +42,20 @@ class BaselineConfig:
 
     ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
     critic_warmup_chunks: int = 0
+    # Departure from docs/method.md 3.6 when > 0: the actor loss adds a behaviour-cloning
+    # term toward the frozen stage-1 pursuit actor's action at each sampled state (the
+    # policy the baseline starts from; `ddpg.with_bc`'s TD3+BC weighting). Traced; whether
+    # the term exists is static (`uses_anchor`).
+    anchor_weight: float = 0.0
 
     def __post_init__(self):
         checks.int_in(self, 0, checks.CHUNKS, "critic_warmup_chunks")
+        checks.in_range(self, "anchor_weight", 0.0, 1e3)
+
+    @property
+    def uses_anchor(self) -> bool:
+        """The static branch: the anchor term is in the actor's loss."""
+        return self.anchor_weight > 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +66,11 @@ class FromPursuitConfig(MsmarConfig):
 
     baseline: BaselineConfig = BaselineConfig()
     baseline_hyper: ddpg.HyperConfig = ddpg.HyperConfig(actor_lr=1e-4)
+
+
+def anchor_field():
+    """A baseline hyper's traced anchor weight (`BaselineConfig.anchor_weight`)."""
+    return traced.field("baseline.anchor_weight", gate="baseline.uses_anchor")
 
 
 def warm_start(pursuit_actor, actor):
@@ -125,19 +141,25 @@ def make_transition(spec, hyper, env_params, state, action, stepped):
     return stage.objective.transition(cfg, hyper[stage.name], state, action, stepped)
 
 
-def critic_first(stage, cfg, spec, learner, buf, key, hyper, state, stepped):
+def critic_first(stage, cfg, spec, learner, buf, key, hyper, state, stepped, frozen):
     """One env step's learning with the actor's learning rate set to 0 until the learner
     has made `critic_warmup_chunks` chunks of updates (traced: one compiled chunk), then
-    the objective's update (None: DDPG on the reward)."""
+    the objective's update (None: DDPG on the reward); with the anchor (`uses_anchor`),
+    its weight and the frozen pursuit actor as the demonstrator of the sampled states."""
     b = cfg.baseline
     start = b.critic_warmup_chunks * cfg.chunk_steps * b.ddpg.updates_per_step
     on = (stage.objective.updates_of(learner) >= start).astype(jnp.float32)
     h = hyper[stage.name]
     h = h.replace(ddpg=h.ddpg.replace(actor_lr=h.ddpg.actor_lr * on))
     hyper = {**hyper, stage.name: h}
+    weight, demo = None, None
+    if b.uses_anchor:
+        weight = h.anchor_weight
+        demo = functools.partial(cfg.pursuit.actor().apply, frozen["pursuit"])
     if stage.objective.update is not None:
-        return stage.objective.update(spec, learner, buf, key, hyper, state, stepped)
-    return ddpg.update_many(spec.ddpg, learner, buf, key, h.ddpg)
+        return stage.objective.update(spec, learner, buf, key, hyper, state, stepped, weight,
+                                      demo)  # fmt: skip
+    return ddpg.update_many(spec.ddpg, learner, buf, key, h.ddpg, weight, demo)
 
 
 def _warm_then_chunk(stage, spec, steps, runner, frozen, hyper, env_params):
@@ -169,6 +191,11 @@ class FromPursuitStage(rollout.DDPGStage):
     @property
     def traced(self) -> tuple[str, ...]:
         return traced.sources(self.hyper_class)
+
+    def static(self, cfg) -> tuple:
+        """Whether the anchor term exists (its weight is traced); nothing without it (so
+        the identities of trainings stored before the anchor existed stay valid)."""
+        return (("baseline.uses_anchor", True),) if cfg.baseline.uses_anchor else ()
 
     def hyper(self, cfg):
         return traced.build(self.hyper_class, cfg)

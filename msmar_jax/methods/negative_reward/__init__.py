@@ -43,6 +43,7 @@ class NegativeRewardConfig(from_pursuit.FromPursuitConfig):
 class NegativeRewardHyper:
     ddpg: ddpg.Hyper = traced.field("baseline_hyper")
     kappa: jax.Array = traced.field("negative_reward.kappa")
+    anchor_weight: jax.Array = from_pursuit.anchor_field()
 
 
 def reward(hyper: NegativeRewardHyper, stepped) -> jax.Array:

@@ -63,6 +63,7 @@ class PrimalDualHyper(lagrangian.LagrangianHyper):
     cost_limit: jax.Array = traced.field("primal_dual.cost_limit")
     lambda_max: jax.Array = traced.field("primal_dual.lambda_max")
     cost_gamma: jax.Array = traced.field("primal_dual.cost_gamma")
+    anchor_weight: jax.Array = from_pursuit.anchor_field()
 
 
 def cost(stepped) -> jax.Array:
@@ -76,11 +77,12 @@ def transition(cfg, hyper, state, action, stepped) -> ddpg.Transition:
                            cost=cost(stepped))  # fmt: skip
 
 
-def update(spec, learner, buf, key, hyper, state, stepped):
-    """The dual step on this env step's costs and finished episodes, then the updates."""
+def update(spec, learner, buf, key, hyper, state, stepped, bc_weight=None, demo=None):
+    """The dual step on this env step's costs and finished episodes, then the updates
+    (`bc_weight`, `demo`: the anchor, `from_pursuit.critic_first`)."""
     h = hyper[NAME]
     learner = lagrangian.dual_step(learner, cost(stepped), stepped.done, h)
-    return lagrangian.update_many(spec.ddpg, learner, buf, key, h)
+    return lagrangian.update_many(spec.ddpg, learner, buf, key, h, bc_weight, demo)
 
 
 def init_learner(cfg, key, state: ddpg.DDPGState) -> lagrangian.LagrangianState:
