@@ -52,6 +52,7 @@ import importlib.abc
 import importlib.util
 import os
 import sys
+import tempfile
 import threading
 
 PINNED = (
@@ -261,34 +262,68 @@ def _running_on() -> int | None:
         return None
 
 
+CORE_LOCKS = "msmar-compile-core-{}.lock"  # in the temp folder: one per core, held by a compile
+
+
+@contextlib.contextmanager
+def _claimed_core(mine: set[int], here: int | None):
+    """A core of `mine` that no other process of this machine is compiling on, as far as
+    they say: the first of (the caller's current core, then the others) whose lock file
+    (`CORE_LOCKS`, flock) is free, held until the block ends; the current core when all
+    are taken or a lock cannot be made. Two processes that compile at once would
+    otherwise share a core whenever the OS had them on the same one when they started
+    (each pinned there, so the OS can no longer move them): each compile at half speed
+    while the other core idles."""
+    import fcntl  # POSIX, as sched_setaffinity (the caller's condition)
+
+    first = here if here in mine else min(mine)
+    for core in [first, *sorted(mine - {first})]:
+        path = os.path.join(tempfile.gettempdir(), CORE_LOCKS.format(core))
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        try:
+            yield core
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+        return
+    yield first
+
+
 @contextlib.contextmanager
 def compile_on_one_core():
     """Every thread of the process held to one of its cores while the block runs (an XLA
     compile: its parallel-task split then is the same on every machine), each thread's
-    own cores restored after; threads started meanwhile get the caller's. The core is the
-    one the caller is running on, so processes that compile at once (test workers, Ray
-    workers) keep to the cores the OS spread them over instead of all taking the first
-    (which one changes no compiled program). Not on systems without sched_setaffinity
-    (there: no change)."""
+    own cores restored after; threads started meanwhile get the caller's. The core is one
+    that no other msmar_jax process is compiling on (`_claimed_core`), the caller's own
+    where it can be, so processes that compile at once (test workers, Ray workers) keep
+    to separate cores (which one changes no compiled program). Not on systems without
+    sched_setaffinity (there: no change)."""
     if not hasattr(os, "sched_setaffinity"):
         yield
         return
     with _LOCK:
         mine = os.sched_getaffinity(0)
-        here = _running_on()
-        core = here if here in mine else min(mine)
-        before = {}
-        for tid in _threads():
-            try:
-                before[tid] = os.sched_getaffinity(tid)
-            except OSError:
-                continue
-            _set_affinity(tid, {core})
-        try:
-            yield
-        finally:
+        with _claimed_core(mine, _running_on()) as core:
+            before = {}
             for tid in _threads():
-                _set_affinity(tid, before.get(tid, mine))
+                try:
+                    before[tid] = os.sched_getaffinity(tid)
+                except OSError:
+                    continue
+                _set_affinity(tid, {core})
+            try:
+                yield
+            finally:
+                for tid in _threads():
+                    _set_affinity(tid, before.get(tid, mine))
 
 
 def _wrap_compiler(module) -> None:

@@ -88,7 +88,9 @@ def finished(work):
     return out
 
 
-GROUPS = {"finished": "train", "swept": "sweep"}  # expensive fixtures -> one xdist worker
+# expensive fixtures -> one xdist worker; make test's sweep shares the tiny run's worker,
+# so the programs both compile (stages 1-2, stage 3 at 2 runs) come from the XLA cache
+GROUPS = {"finished": "train", "swept": "train", "swept_2x2": "sweep"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import envs
-from msmar_jax import methods
+from msmar_jax import cli, methods
 from msmar_jax.core import networks as encoders
 from msmar_jax.methods.msmar import config as pipeline
 from msmar_jax.methods.msmar import discriminator, recovery
@@ -421,9 +421,22 @@ def _train(tmp_path, content: bytes, *args) -> subprocess.CompletedProcess:
         (b"[profiles.other]\npursuit_hyper = { critic_lr = inf }\n", [], "[profiles.other]"),
     ],
 )
-def test_msmar_train_refuses_with_exit_2(tmp_path, content, args, needle):
-    proc = _train(tmp_path, content, *args)
-    assert needle in proc.stderr and str(tmp_path / "c.toml") in proc.stderr, proc.stderr
+def test_msmar_train_refuses_with_exit_2(tmp_path, capsys, content, args, needle):
+    # in this process (cli.main, as `msmar` calls it); one of the cases also as a real
+    # `msmar train` process below
+    path = tmp_path / "c.toml"
+    path.write_bytes(content)
+    out = tmp_path / "run"
+    capsys.readouterr()
+    assert cli.main(["train", str(path), "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert needle in err and str(path) in err and not out.exists(), err
+
+
+def test_msmar_train_process_refuses_with_exit_2_and_one_line(tmp_path):
+    proc = _train(tmp_path, b"levels = " + b"[" * 5000 + b"]" * 5000 + b"\n")
+    assert "deeper than" in proc.stderr and str(tmp_path / "c.toml") in proc.stderr, proc.stderr
 
 
 @pytest.mark.parametrize(

@@ -8,9 +8,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import envs
-from envs import core, dynamics, evader, obstacles, observation, prng
+from envs import core, dynamics, evader, observation, obstacles, prng
 
 JITTED = (dynamics.sin_cos, dynamics.arccos, prng._threefry2x32)
 MODULES = (dynamics, obstacles, core, evader, observation, prng)
@@ -30,6 +31,8 @@ def _episode(cfg, params):
     return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(3), 64))
 
 
+@pytest.mark.slow  # ~40 s; make test keeps the end-to-end proof: the tiny run's bitwise
+# record (test_train_cli), made before these helpers were jitted, still matches
 def test_nested_jit_helpers_give_the_plain_bodies_bits(monkeypatch):
     cfg = envs.EnvConfig(scenario="mixed", evader="advantage")
     params = envs.curriculum_params(envs.make_params(cfg), 3)

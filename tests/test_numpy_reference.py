@@ -29,11 +29,18 @@ POS_ATOL = 0.02  # m per step taken
 ANGLE_ATOL = 1e-5  # rad per step taken
 OBS_ATOL = 2e-4
 
+# make test: every scenario and every evader at least once (6 cases, each ~8-16 s of
+# compile); make test-slow: the other pairs as well
+SLOW = pytest.mark.slow
 CASES = [
-    ("pursuit", "flee"), ("pursuit", "advantage"), ("pursuit", "straight"),
-    ("spheres", "flee"), ("spheres", "advantage"), ("spheres", "straight"),
-    ("dynamic", "flee"), ("dynamic", "advantage"), ("dynamic", "straight"),
-    ("cylinders", "flee"), ("cylinders", "advantage"), ("cylinders", "straight"),
+    ("pursuit", "flee"), pytest.param("pursuit", "advantage", marks=SLOW),
+    pytest.param("pursuit", "straight", marks=SLOW),
+    pytest.param("spheres", "flee", marks=SLOW), ("spheres", "advantage"),
+    pytest.param("spheres", "straight", marks=SLOW),
+    pytest.param("dynamic", "flee", marks=SLOW), pytest.param("dynamic", "advantage", marks=SLOW),
+    ("dynamic", "straight"),
+    ("cylinders", "flee"), pytest.param("cylinders", "advantage", marks=SLOW),
+    pytest.param("cylinders", "straight", marks=SLOW),
     ("mixed", "flee"), ("spheres_paper", "advantage"),
 ]  # fmt: skip
 

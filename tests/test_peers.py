@@ -27,7 +27,10 @@ def _actions(n, steps, seed=0):
     return np.random.default_rng(seed).uniform(-1, 1, (steps, n, 3)).astype(np.float32)
 
 
-@pytest.mark.parametrize("scenario", shapes.SCENARIOS)
+@pytest.mark.parametrize(
+    "scenario",
+    [pytest.param(s, marks=pytest.mark.slow) if s == "pursuit" else s for s in shapes.SCENARIOS],
+)  # make test: spheres_paper (its obstacles); make test-slow: both
 def test_vector_env_backends_agree_with_each_other(scenario):
     """From the same start, the jitted JAX batch and the NumPy reference batch give the
     same observations, rewards and terminations (float32 vs float64 tolerance) while no

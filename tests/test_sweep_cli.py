@@ -1,10 +1,13 @@
-"""`msmar sweep` end to end on the tiny config: a 2 x 2 grid (switch.epsilon x
-recovery.bc_weight) x 2 seeds = 8 runs. Stages 1-2 are trained once per seed and
-shared; stage 3 in two static groups (bc on / off) of 4 runs each (that a sweep's run
-equals `msmar train`'s bitwise is in test_train_cli, beside its tiny run). The same
-table comes back after kill -9 and --resume, and the same rows from 2 devices with the
-memory planner cutting the groups and from the Ray engine with a worker killed mid-task
-(on the bc-off half of the grid)."""
+"""`msmar sweep` end to end on the tiny config. make test: a grid over the static
+`recovery.cost` (g, g_clamped) x 2 seeds = 4 runs: stages 1-2 trained once per seed and
+shared, stage 3 in two static groups of 2 runs (the g group compiles the programs of
+`msmar train`'s tiny run, which shares this worker and the session's XLA cache). make
+test-slow: a 2 x 2 grid (switch.epsilon x recovery.bc_weight) x 2 seeds = 8 runs, stage 3
+in two static groups (bc on / off) of 4 runs each; the same table comes back after kill
+-9 and --resume, and the same rows from 2 devices with the memory planner cutting the
+groups and from the Ray engine with a worker killed mid-task (on the bc-off half of the
+grid). That a sweep's run equals `msmar train`'s bitwise is in test_train_cli, beside
+its tiny run."""
 
 from __future__ import annotations
 
@@ -26,11 +29,12 @@ from msmar_jax.runs import config, memory, run_io, sweep
 
 METHOD = methods.get("msmar")
 GRID = ["--grid", "switch.epsilon=-0.1,0.0", "--grid", "recovery.bc_weight=0,0.4", "--seeds", "2"]
+COSTS = ["--grid", "recovery.cost=g,g_clamped", "--seeds", "2"]
 
 
-def _sweep(work, out, *extra, env=None):
+def _sweep(work, out, *extra, env=None, grid=GRID):
     root, base_env = work
-    cmd = [sys.executable, "-m", "msmar_jax", "sweep", str(root / "tiny.toml"), *GRID,
+    cmd = [sys.executable, "-m", "msmar_jax", "sweep", str(root / "tiny.toml"), *grid,
            "--out", str(out), *extra]  # fmt: skip
     return subprocess.Popen(cmd, env={**base_env, **(env or {})}, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -44,6 +48,15 @@ def _done(proc, timeout=900):
 
 @pytest.fixture(scope="module")
 def swept(work):
+    """The make-test sweep: recovery.cost = g, g_clamped x 2 seeds."""
+    out = work[0] / "sweep_costs"
+    _done(_sweep(work, out, "--quiet", grid=COSTS))
+    return out
+
+
+@pytest.fixture(scope="module")
+def swept_2x2(work):
+    """The slow tests' sweep: `GRID` (switch.epsilon x recovery.bc_weight x 2 seeds)."""
     out = work[0] / "sweep"
     _done(_sweep(work, out, "--quiet"))
     return out
@@ -58,14 +71,15 @@ def _table(out) -> dict:
 def test_stages_are_shared_and_grouped_and_the_files_are_written(swept):
     r = json.loads((swept / "sweep.json").read_text())
     assert r["stages"] == {
-        "pursuit": {"runs": 8, "trainings": 2, "shared": True},
-        "disc": {"runs": 8, "trainings": 2, "shared": True},
-        "recovery": {"runs": 8, "trainings": 8, "shared": False},
+        "pursuit": {"runs": 4, "trainings": 2, "shared": True},
+        "disc": {"runs": 4, "trainings": 2, "shared": True},
+        "recovery": {"runs": 4, "trainings": 4, "shared": False},
     }
     train = [(u["stage"], u["runs"]) for u in r["units"] if u["kind"] == "train"]
-    assert train == [("pursuit", 2), ("disc", 2), ("recovery", 4), ("recovery", 4)]
+    assert train == [("pursuit", 2), ("disc", 2), ("recovery", 2), ("recovery", 2)]
     assert all(u["compile_s"] > 0 for u in r["units"] if u["kind"] == "train")
-    assert len(r["points"]) == 4 and sum(p["best"] for p in r["points"]) == 1
+    assert sorted(p["label"] for p in r["points"]) == ["recovery.cost=g", "recovery.cost=g_clamped"]
+    assert len(r["points"]) == 2 and sum(p["best"] for p in r["points"]) == 1
     means = [p["metrics"]["reach_avoid_rate"]["mean"] for p in r["points"]]
     assert means == sorted(means, reverse=True)
     for p in r["points"]:
@@ -80,7 +94,7 @@ def test_stages_are_shared_and_grouped_and_the_files_are_written(swept):
     assert r["best"]["test"]["per_seed"] != best["per_seed"]  # other keys: test, not validation
     for name in ("sweep.md", "sweep.csv", "sweep.png"):
         assert (swept / name).stat().st_size > 0
-    assert len((swept / "sweep.csv").read_text().splitlines()) == 5
+    assert len((swept / "sweep.csv").read_text().splitlines()) == 3
 
 
 def _metrics_rows(out, stage: str) -> int:
@@ -101,7 +115,7 @@ def _wait_for(proc, what, deadline=600):
 
 
 @pytest.mark.slow  # about 160 s; make test-slow (the Ray test below resumes a killed unit too)
-def test_kill_9_then_resume_gives_the_same_table_and_damage_is_named(work, swept, tmp_path):
+def test_kill_9_then_resume_gives_the_same_table_and_damage_is_named(work, swept_2x2, tmp_path):
     out = work[0] / "sweep_killed"
     proc = _sweep(work, out, "--quiet")
     _wait_for(proc, lambda: _metrics_rows(out, "recovery") >= 2)  # inside stage 3
@@ -126,11 +140,11 @@ def test_kill_9_then_resume_gives_the_same_table_and_damage_is_named(work, swept
     assert [u["stage"] for u in r["units"] if u["kind"] == "train"] in (
         ["recovery"], ["recovery", "recovery"])  # fmt: skip
     assert any(u["resumed"] for u in r["units"])
-    assert _table(out) == _table(swept)
+    assert _table(out) == _table(swept_2x2)
 
 
 @pytest.mark.slow  # about 290 s of 2-device compiles; make test-slow
-def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept):
+def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept_2x2):
     """MSMAR_DEVICES gives 2 host devices; --max-memory lets only 2 recovery runs in a unit,
     so the bc-off group of 4 runs (2 points x 2 seeds) is cut in 2 slices of 2, each
     sharded 1 run per device (the other stages cut as far as the same limit says). Each
@@ -171,7 +185,7 @@ def test_two_devices_with_groups_cut_by_memory_give_the_same_rows(work, swept):
     assert ("recovery", 2) in want and ("recovery", 4) not in want
     assert [(u["stage"], u["runs"]) for u in r["units"] if u["kind"] == "train"] == want
     assert r["devices"] == 2
-    _same_points(out, swept)
+    _same_points(out, swept_2x2)
 
 
 def _same_points(out, swept) -> None:
@@ -185,7 +199,7 @@ def _same_points(out, swept) -> None:
 
 
 @pytest.mark.slow  # Ray start-up and a killed worker: about 130 s; make test-slow
-def test_ray_engine_retries_a_killed_worker_and_gives_the_same_rows(work, swept):
+def test_ray_engine_retries_a_killed_worker_and_gives_the_same_rows(work, swept_2x2):
     """The bc-off half of the grid (2 points x 2 seeds) through a local Ray cluster; a
     worker killed inside stage 3: the unit is retried, resumes its checkpoint, and every
     point's rows are the local sweep's bitwise (runs_axis map: a run's numbers do not
@@ -203,7 +217,7 @@ def test_ray_engine_retries_a_killed_worker_and_gives_the_same_rows(work, swept)
     _done(proc)
     r = json.loads((out / "sweep.json").read_text())
     assert any(u["resumed"] for u in r["units"])  # the retried unit resumed its checkpoint
-    _same_points(out, swept)
+    _same_points(out, swept_2x2)
 
 
 def test_a_run_that_cannot_fit_is_refused_in_one_line(work, tmp_path, capsys):

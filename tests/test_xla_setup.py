@@ -54,6 +54,29 @@ def test_this_process_compiles_unsplit_programs_and_gives_the_cores_back():
     assert os.sched_getaffinity(0) == before
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or xla_setup.cores() < 2,
+                    reason="needs 2 cores and sched_setaffinity")  # fmt: skip
+def test_a_compile_takes_a_core_no_other_compile_holds():
+    # the oracle: the lock files themselves (another process's compile holds its core's)
+    import fcntl
+    import tempfile
+
+    mine = os.sched_getaffinity(0)
+    with xla_setup.compile_on_one_core():
+        (free,) = os.sched_getaffinity(0)
+    path = os.path.join(tempfile.gettempdir(), xla_setup.CORE_LOCKS.format(free))
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a compile elsewhere would
+        for _ in range(3):
+            with xla_setup.compile_on_one_core():
+                (core,) = os.sched_getaffinity(0)
+            assert core != free and core in mine
+    finally:
+        os.close(fd)
+    assert os.sched_getaffinity(0) == mine
+
+
 @pytest.mark.skipif(shutil.which("taskset") is None or len(os.sched_getaffinity(0)) < 2,
                     reason="needs taskset and 2 cores")  # fmt: skip
 def test_a_long_dot_is_bitwise_the_same_on_one_core_as_on_all(tmp_path):
