@@ -262,15 +262,16 @@ def _running_on() -> int | None:
         return None
 
 
-CORE_LOCKS = "msmar-compile-core-{}.lock"  # in the temp folder: one per core, held by a compile
+CORE_LOCKS = "msmar-compile-core-{}.lock"  # one per core, held by a compile, in LOCK_DIR
+LOCK_DIR = tempfile.gettempdir()
 
 
 @contextlib.contextmanager
 def _claimed_core(mine: set[int], here: int | None):
     """A core of `mine` that no other process of this machine is compiling on, as far as
     they say: the first of (the caller's current core, then the others) whose lock file
-    (`CORE_LOCKS`, flock) is free, held until the block ends; the current core when all
-    are taken or a lock cannot be made. Two processes that compile at once would
+    (`CORE_LOCKS` in `LOCK_DIR`, flock) is free, held until the block ends; the current
+    core when all are taken or a lock cannot be made. Two processes that compile at once would
     otherwise share a core whenever the OS had them on the same one when they started
     (each pinned there, so the OS can no longer move them): each compile at half speed
     while the other core idles."""
@@ -278,7 +279,7 @@ def _claimed_core(mine: set[int], here: int | None):
 
     first = here if here in mine else min(mine)
     for core in [first, *sorted(mine - {first})]:
-        path = os.path.join(tempfile.gettempdir(), CORE_LOCKS.format(core))
+        path = os.path.join(LOCK_DIR, CORE_LOCKS.format(core))
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
         except OSError:

@@ -56,23 +56,27 @@ def test_this_process_compiles_unsplit_programs_and_gives_the_cores_back():
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or xla_setup.cores() < 2,
                     reason="needs 2 cores and sched_setaffinity")  # fmt: skip
-def test_a_compile_takes_a_core_no_other_compile_holds():
-    # the oracle: the lock files themselves (another process's compile holds its core's)
+def test_a_compile_takes_a_core_no_other_compile_holds(tmp_path, monkeypatch):
+    # the oracle: the lock files themselves (another process's compile holds its core's),
+    # in a folder of this test's own (the suite's other processes lock the shared one)
     import fcntl
-    import tempfile
 
+    monkeypatch.setattr(xla_setup, "LOCK_DIR", str(tmp_path))
     mine = os.sched_getaffinity(0)
     with xla_setup.compile_on_one_core():
         (free,) = os.sched_getaffinity(0)
-    path = os.path.join(tempfile.gettempdir(), xla_setup.CORE_LOCKS.format(free))
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
+    held = []
+    for core in [free, *sorted(mine - {free})]:
+        fd = os.open(tmp_path / xla_setup.CORE_LOCKS.format(core), os.O_RDWR | os.O_CREAT)
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a compile elsewhere would
-        for _ in range(3):
-            with xla_setup.compile_on_one_core():
-                (core,) = os.sched_getaffinity(0)
-            assert core != free and core in mine
-    finally:
+        held.append(fd)
+        with xla_setup.compile_on_one_core():
+            (got,) = os.sched_getaffinity(0)
+        if len(held) < len(mine):  # a free core is left: never one that is held
+            assert got in mine and got not in [free, *sorted(mine - {free})][: len(held)]
+        else:  # every core held elsewhere: the caller's own (no lock, no wait)
+            assert got in mine
+    for fd in held:
         os.close(fd)
     assert os.sched_getaffinity(0) == mine
 
