@@ -154,6 +154,34 @@ def test_point_errors_name_the_key_and_the_point(tmp_path):
     assert pts[0].cfg.seeds == 3 and pts[0].cfg.disc.lr == 1e-3
 
 
+def test_a_sweep_planned_before_a_neutral_option_existed_resumes(tmp_path, monkeypatch):
+    """--resume checks the points' configs under the store's rule: a key added later at
+    its neutral value (sweep_store.NEUTRAL) leaves the plan as it was, another value not."""
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+
+    def planned(*overrides):
+        pts = sweep_points.resolve_points(path, None, ["method=negative_reward"],
+                                          [tuple(overrides)], 2)  # fmt: skip
+        return sweep.Sweep(tmp_path / "out", pts, sweep.SweepOptions(seeds=2, devices=1))
+
+    (tmp_path / "out").mkdir()
+    real = config.to_dict
+
+    def before_the_option(cfg):  # the code before baseline.anchor_weight existed
+        d = real(cfg)  # (to_dict recurses through this hook: only the top level has it)
+        d.get("baseline", {}).pop("anchor_weight", None)
+        return d
+
+    with monkeypatch.context() as m:
+        m.setattr(config, "to_dict", before_the_option)
+        planned(("disc.lr", "1e-3")).check_plan(resume=False)
+    planned(("disc.lr", "1e-3")).check_plan(resume=True)  # today's code: the same sweep
+    for other in [("disc.lr", "2e-3")], [("disc.lr", "1e-3"), ("baseline.anchor_weight", "0.5")]:
+        with pytest.raises(ConfigError, match="--resume with other points"):
+            planned(*other).check_plan(resume=True)
+
+
 # -------------------------------------------------------------- intervals of rates
 
 

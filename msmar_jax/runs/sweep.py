@@ -164,7 +164,7 @@ class Sweep:
             else sorted({m.name for m in self.methods.values()}),
             "seeds": self.opt.seeds, "metric": self.opt.metric,
             "points": [{"index": p.index, "overrides": [list(o) for o in p.overrides],
-                        "config": sweep_store.digest(config.dumps(p.cfg))} for p in self.points],
+                        "config": sweep_store.config_digest(p.cfg)} for p in self.points],
         }  # fmt: skip
 
     def check_plan(self, resume: bool) -> None:

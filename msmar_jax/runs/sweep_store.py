@@ -59,6 +59,13 @@ def digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def config_digest(cfg) -> str:
+    """A whole config's digest under the same rule as the identities (`flat`: a `NEUTRAL`
+    key at its neutral value left out), so a sweep planned before a new option existed
+    resumes after it (the sweep plan's point check)."""
+    return digest(sorted(flat(cfg).items()))
+
+
 def identity(method, cfg, seed: int, upto: int) -> str:
     """Which training of stage `upto` a run needs: equal for runs that share it. Under
     runs_axis "map" a seed's training is bitwise the same whatever else shares its call
