@@ -5,13 +5,19 @@ How the variants of `experiments/results/variants.md` were compared.
 
     python experiments/validation_scores.py RUN_DIR [RUN_DIR ...] [--eps=-0.2,-0.1,0.0]
     python experiments/validation_scores.py --reproduce OUT ENTRY [ENTRY ...] [--seeds 8]
+    python experiments/validation_scores.py --reproduce OUT ENTRY --generalisation DIR
+    python experiments/validation_scores.py --reproduce OUT ENTRY --set KEY=VALUE  (a variant)
 
 RUN_DIR: a `msmar train` folder. --reproduce: entries (table rows such as msmar,
 lstm_n15) of a `msmar reproduce --profile full` store, read without training anything.
+--generalisation DIR: instead, each entry's generalisation table (`msmar evaluate
+--generalisation`'s conditions, 256 episodes per seed of --keys: validation to choose,
+test to report) in DIR/ENTRY/.
 """
 
 import argparse
 import dataclasses
+import pathlib
 
 from msmar_jax import methods
 from msmar_jax.runs import evaluate, evaluate_stats, reproduce, run_io, spec
@@ -40,6 +46,15 @@ def main():
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--config", default="experiments/configs/msmar.toml")
     ap.add_argument("--eps", default="-0.2,-0.1,0.0")
+    ap.add_argument("--generalisation", metavar="DIR")
+    ap.add_argument("--keys", choices=("validation", "test"), default="validation")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="with --reproduce: a config override for every entry (a variant)",
+    )
     a = ap.parse_args()
     grid = [float(x) for x in a.eps.split(",")]
     if a.reproduce is None:
@@ -49,12 +64,21 @@ def main():
         return
     from msmar_jax.runs import sweep
 
-    rep = reproduce.Reproduction(a.config, "full", a.seeds, a.reproduce, progress=False)
+    rep = reproduce.Reproduction(a.config, "full", a.seeds, a.reproduce, a.set, progress=False)
     points = rep.points(a.runs)
     s = sweep.Sweep(rep.out, points, sweep.SweepOptions(seeds=a.seeds, progress=False))
     for name, p in zip(a.runs, points, strict=True):
         params = s._params([(p, seed) for seed in range(a.seeds)])
-        scores(name, s.methods[p.index], p.cfg, params, grid)
+        if a.generalisation is None:
+            scores(name, s.methods[p.index], p.cfg, params, grid)
+            continue
+        from msmar_jax.runs import generalise
+
+        method = s.methods[p.index]
+        table = generalise.generalise(method, p.cfg, params, spec.RunSpec.of(method, p.cfg).hyper,
+                                      episodes=EPISODES, stream=a.keys)  # fmt: skip
+        generalise.write(table, pathlib.Path(a.generalisation, name))
+        print(name, generalise.markdown(table), flush=True)
 
 
 if __name__ == "__main__":
