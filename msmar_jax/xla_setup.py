@@ -51,6 +51,7 @@ import functools
 import importlib.abc
 import importlib.util
 import os
+import pathlib
 import sys
 import tempfile
 import threading
@@ -407,6 +408,25 @@ def _device_free_keys() -> None:
     _after_import(_CACHE_KEY, _strip_single_device)
 
 
+def cpu_class(cpuinfo: str | None = None) -> str:
+    """The class of x86-64 CPU a bitwise record holds for (docs/reliability.md 6.1):
+    "avx512" where the CPU has AVX-512F, "avx2" where it has AVX2 and FMA only, else
+    "other". The pinned settings generate the same AVX2 code on both, but the two
+    classes measured so far (AMD EPYC with and without AVX-512) give other last bits from
+    the first learning step, so a record names its class. From /proc/cpuinfo's flags
+    ("other" where it cannot be read)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = pathlib.Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return "other"
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines()
+                  if line.startswith("flags")), [])  # fmt: skip
+    if "avx512f" in flags:
+        return "avx512"
+    return "avx2" if {"avx2", "fma"} <= set(flags) else "other"
+
+
 def describe() -> dict:
     """What a record needs to say about the numbers' conditions."""
     import jax
@@ -417,4 +437,5 @@ def describe() -> dict:
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "jax": jax.__version__,
         "jaxlib": jaxlib.__version__,
+        "cpu_class": cpu_class(),
     }

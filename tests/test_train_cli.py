@@ -688,6 +688,7 @@ def test_truncated_checkpoints_give_one_line_without_asyncio_noise(work, finishe
 
 
 FIXTURES = pathlib.Path(__file__).parent / "fixtures"
+RECORDS = {"avx512": "tiny_record.json", "avx2": "tiny_record_avx2.json"}  # by xla_setup.cpu_class
 
 
 INTERVAL_KEYS = ("ci95", "interval")  # derived from the per-seed values, kept out of records
@@ -759,28 +760,54 @@ def test_the_tiny_run_is_bitwise_its_record_on_any_x86_64_cpu(finished):
     """docs/reliability.md's guarantee, checked on whatever machine runs the suite: with
     msmar_jax's pinned XLA settings (msmar_jax.xla_setup) and the pinned library versions,
     the tiny run's metrics rows, evaluation.json and each stage's params bytes (SHA-256)
-    equal tests/fixtures/tiny_record.json exactly. The record was made on an AMD EPYC with
-    AVX-512 (`python experiments/determinism.py`, which also shows 1 or 2 cores, 1 or 2
-    host devices and a cold or warm compilation cache giving the same bits). A jax,
-    jaxlib, flax, optax or chex bump, or a deliberate change of the numbers, re-makes it:
-    `python tests/fixtures/record.py --conditions RUN_DIR > tests/fixtures/tiny_record.json`
-    with RUN_DIR a fresh `msmar train tests' tiny.toml`."""
+    equal the record of this machine's CPU class exactly (`xla_setup.cpu_class`:
+    tests/fixtures/tiny_record.json for AVX-512, made on an AMD EPYC with AVX-512 by
+    `python experiments/determinism.py`, which also shows 1 or 2 cores, 1 or 2 host
+    devices and a cold or warm compilation cache giving the same bits;
+    tiny_record_avx2.json for AVX2 without AVX-512, made on an AMD EPYC of that class: the
+    two classes give other last bits from the first learning chunk on). A jax, jaxlib,
+    flax, optax or chex bump, or a deliberate change of the numbers, re-makes them:
+    `python tests/fixtures/record.py --conditions RUN_DIR > tests/fixtures/FILE` on a
+    machine of each class, with RUN_DIR a fresh `msmar train tests' tiny.toml`."""
     from msmar_jax import xla_setup
 
-    want = json.loads((FIXTURES / "tiny_record.json").read_text())
     here = xla_setup.describe()
     if not here["xla_pinned"]:
         pytest.skip("MSMAR_XLA_PIN=0: XLA's machine-dependent defaults, no bitwise record")
-    for key in ("jax", "jaxlib"):
+    name = RECORDS.get(here["cpu_class"])
+    assert name is not None, (
+        f"no bitwise record for CPU class {here['cpu_class']!r} (x86-64 without AVX2 is "
+        "outside the guarantee, docs/reliability.md 6.1)"
+    )
+    want = json.loads((FIXTURES / name).read_text())
+    for key in ("jax", "jaxlib", "cpu_class"):
         assert here[key] == want["conditions"][key], (
             f"{key} {here[key]} is not the record's {want['conditions'][key]}: re-make "
-            "tests/fixtures/tiny_record.json (this test's docstring)"
+            f"tests/fixtures/{name} (this test's docstring)"
         )
     now = _record(finished)
     assert now["params_sha256"] == want["params_sha256"]
     assert now["evaluation"] == want["evaluation"]
     for i, (a, b) in enumerate(zip(now["rows"], want["rows"], strict=True)):
         assert a == b, f"row {i}"
+
+
+def test_the_cpu_classes_records_agree_on_the_warm_up_and_differ_in_the_last_bits():
+    """The two records are of the same run: equal where no learning step ran yet (stage
+    1's warm-up chunks), and within float32 rounding of each other afterwards (the
+    measured cross-class difference, docs/reliability.md 6.1); and the class is read
+    from /proc/cpuinfo's flags."""
+    from msmar_jax import xla_setup
+
+    a, b = (json.loads((FIXTURES / n).read_text()) for n in RECORDS.values())
+    assert a["rows"][:2] == b["rows"][:2] and a["rows"] != b["rows"]
+    for ra, rb in zip(a["rows"], b["rows"], strict=True):
+        for k, v in ra.items():
+            if isinstance(v, float) and v:
+                assert rb[k] == pytest.approx(v, rel=1e-3, abs=1e-5), k
+    assert xla_setup.cpu_class("flags\t: fpu avx2 fma avx512f\n") == "avx512"
+    assert xla_setup.cpu_class("flags\t: fpu sse4_2 avx avx2 fma\n") == "avx2"
+    assert xla_setup.cpu_class("flags\t: fpu sse4_2 avx\n") == "other"
 
 
 def test_thresholds_are_traced_one_compiled_call_for_all(finished, monkeypatch):
