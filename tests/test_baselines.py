@@ -178,6 +178,14 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
             ids = [sweep_store.identity(methods.get(name), cfg, s, 1) for s in range(8)]
             assert sum((store / name / f"{i}.msgpack").is_file() for i in ids) == found
     assert "baseline.critic_warmup_chunks" not in sweep_store.flat(_cfg())
+    # MSMAR's stage 3: recovery.danger_weight at 0 is the reproduction's training, at 1 the
+    # danger_weight sweep's (stored after the key existed)
+    swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
+    for sets, here, there in (((), 8, 0), (("recovery.danger_weight=1",), 0, 8)):
+        cfg = _cfg(*sets)
+        ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
+        assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
+        assert sum((swept / f"{i}.msgpack").is_file() for i in ids) == there
 
 
 def test_the_baselines_get_msmars_stage_two_and_three_env_steps():

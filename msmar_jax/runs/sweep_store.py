@@ -21,7 +21,8 @@ from msmar_jax.runs import config, run_io, spec
 # it did before the key existed: at that value `flat` leaves the key out, so the
 # identities and evaluation keys of what was stored before stay valid (a committed
 # reproduction is not retrained because a new option appeared).
-NEUTRAL = {"baseline.critic_warmup_chunks": 0, "baseline.anchor_weight": 0.0}
+NEUTRAL = {"baseline.critic_warmup_chunks": 0, "baseline.anchor_weight": 0.0,
+           "recovery.danger_weight": 0.0}  # fmt: skip
 
 
 def flat(cfg) -> dict:

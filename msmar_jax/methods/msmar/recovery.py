@@ -42,28 +42,39 @@ class RecoveryConfig:
     # toward the scripted look-ahead shield's action at each stored state (ddpg.actor_loss;
     # the shield is queried in training only, the learned actor acts alone at test time).
     bc_weight: float = 0.0
+    # Departure from docs/method.md 3.4 when > 0: reward -= danger_weight [g(s') > 0], a step
+    # cost for ending inside the failure set (-g alone changes by little across its edge).
+    danger_weight: float = 0.0
 
     def __post_init__(self):
         checks.one_of(self, "cost", COSTS)
         checks.in_range(self, "crash_penalty", -1e6, 0.0)
         checks.in_range(self, "closing_weight", 0.0, 1e3)
         checks.in_range(self, "bc_weight", 0.0, 1e3)
+        checks.in_range(self, "danger_weight", 0.0, 1e3)
 
     @property
     def uses_bc(self) -> bool:
         """The static branch: demo actions are stored and the bc term is in the loss."""
         return self.bc_weight > 0.0
 
+    @property
+    def uses_danger(self) -> bool:
+        """The static branch: the danger step cost is in the reward."""
+        return self.danger_weight > 0.0
+
 
 @struct.dataclass
 class RecoveryHyper:
     """The recovery stage's traced values: its DDPG learner's, the reward's crash
-    penalty and closing weight, and the behaviour-cloning weight."""
+    penalty, closing weight and danger weight, and the behaviour-cloning weight."""
 
     ddpg: ddpg.Hyper = traced.field("recovery_hyper")
     crash_penalty: jax.Array = traced.field("recovery.crash_penalty")
     closing_weight: jax.Array = traced.field("recovery.closing_weight")
     bc_weight: jax.Array = traced.field("recovery.bc_weight", gate="recovery.uses_bc")
+    danger_weight: jax.Array = traced.field("recovery.danger_weight",
+                                            gate="recovery.uses_danger")  # fmt: skip
 
     @staticmethod
     def of(cfg) -> RecoveryHyper:
@@ -75,13 +86,16 @@ def recovery_transition(
     demo_action=None,
 ) -> ddpg.Transition:  # fmt: skip
     """The transition state -> stepped with the recovery reward -C(s') + crash penalty (+
-    the closing term); `demo_action`: the demonstrator's action at state (bc only)."""
+    the closing term, - the danger term where it is on); `demo_action`: the
+    demonstrator's action at state (bc only)."""
     cost = stepped.metrics["g"]
     if cfg.cost == "g_clamped":
         cost = jnp.maximum(cost, 0.0)
     reward = -cost + hyper.crash_penalty * stepped.metrics["crash"]
     closed = (state.metrics["range"] - stepped.metrics["range"]) / 1000.0
     reward = reward + hyper.closing_weight * closed
+    if cfg.uses_danger:  # static: off, the reward's ops (and bits) are the spec's
+        reward = reward - hyper.danger_weight * (stepped.metrics["g"] > 0.0)
     return ddpg.Transition(
         obs=state.obs, action=action, reward=reward, next_obs=stepped.obs,
         terminated=stepped.info["terminated"],
