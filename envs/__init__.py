@@ -17,6 +17,7 @@ from envs.core import GameState, StepInfo, failure_margin, reset, step, target_m
 from envs.observation import EGO_SIZE, OBSTACLE_FEATURES, observation_size, split_observation
 from envs.params import (
     CURRICULUM,
+    EVADER_MIX,
     EVADERS,
     SCENARIOS,
     EnvConfig,
@@ -28,8 +29,8 @@ from envs.params import (
 )
 
 __all__ = [
-    "CURRICULUM", "EGO_SIZE", "EVADERS", "OBSTACLE_FEATURES", "SCENARIOS", "EnvConfig",
-    "EnvParams", "FreshAutoResetWrapper", "GameState", "PursuitEnv", "StepInfo",
+    "CURRICULUM", "EGO_SIZE", "EVADER_MIX", "EVADERS", "OBSTACLE_FEATURES", "SCENARIOS",
+    "EnvConfig", "EnvParams", "FreshAutoResetWrapper", "GameState", "PursuitEnv", "StepInfo",
     "auto_reset_step", "batch_auto_reset_step", "curriculum_params", "failure_margin", "make",
     "make_params", "observation_size", "override_params", "reset", "split_observation",
     "stack_params", "step", "target_margin",

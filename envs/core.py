@@ -20,14 +20,15 @@ from envs.obstacles import (
     paper_layout,
     random_layout,
 )
-from envs.params import PURSUER_START_Z, EnvConfig, EnvParams
+from envs.params import EVADER_MIX, PURSUER_START_Z, EnvConfig, EnvParams
 
 
 @struct.dataclass
 class GameState:
     """Everything the game needs to continue: both aircraft, the evader's current
-    manoeuvre index, the obstacles (positions at this step), the step count and the
-    env's own key (for the random evader and fresh auto-reset starts)."""
+    manoeuvre index, the obstacles (positions at this step), the step count, the env's
+    own key (for the random evader and fresh auto-reset starts) and, for `evader =
+    "mix"` only, the episode's evader kind (an index into `EVADER_MIX`; None otherwise)."""
 
     pursuer: Aircraft
     evader: Aircraft
@@ -35,6 +36,7 @@ class GameState:
     obstacles: Obstacles
     t: jax.Array
     key: jax.Array
+    evader_kind: jax.Array | None = None
 
 
 @struct.dataclass
@@ -79,7 +81,7 @@ def _d_obs(cfg: EnvConfig, p: Aircraft, obs: Obstacles) -> jax.Array:
 
 
 # Independent uniform streams of the reset key (envs.prng; obstacles use OBSTACLE_STREAM).
-_EVADER_STREAM, _PURSUER_STREAM = 1, 2
+_EVADER_STREAM, _PURSUER_STREAM, _KIND_STREAM = 1, 2, 4  # obstacles: 3
 
 
 def _draw_pursuer(key, params: EnvParams, tries: int | None = None) -> Aircraft:
@@ -140,9 +142,14 @@ def reset(cfg: EnvConfig, params: EnvParams, key: jax.Array) -> GameState:
             obs = random_layout(key, cfg, params)
             obs = deactivate_near(obs, _xyz(p), params.d_safe)
             obs = deactivate_near(obs, _xyz(e), params.d_safe)
+    kind = None
+    if cfg.evader == "mix":  # its own stream: every other draw is as without the mix
+        u = prng.uniform(key, 1, _KIND_STREAM)[0]
+        kind = jnp.minimum((u * len(EVADER_MIX)).astype(jnp.int32), len(EVADER_MIX) - 1)
     return GameState(
-        pursuer=p, evader=e, evader_index=jnp.int32(2), obstacles=obs, t=jnp.int32(0), key=k_state
-    )
+        pursuer=p, evader=e, evader_index=jnp.int32(2), obstacles=obs, t=jnp.int32(0),
+        key=k_state, evader_kind=kind,
+    )  # fmt: skip
 
 
 def _crashed(z, d_obs, params: EnvParams):
@@ -278,9 +285,9 @@ def step(
         action, (params.nx_lo, params.nx_hi), (params.nz_lo, params.nz_hi), params.mu_max
     )
     u_p = Control.from_overloads(n_x, n_z, mu)
-    u_e, index = evader_lib.evader_control(
-        cfg, params, gs.pursuer, gs.evader, _obstacles(cfg, gs), gs.t, gs.evader_index, k_evader
-    )
+    p, e, i, kind = gs.pursuer, gs.evader, gs.evader_index, gs.evader_kind
+    u_e, index = evader_lib.evader_control(cfg, params, p, e, _obstacles(cfg, gs), gs.t, i,
+                                           k_evader, kind)  # fmt: skip
     gs, success, crash = advance(cfg, params, gs.replace(key=key, evader_index=index), u_p, u_e)
     info = outcome(cfg, params, gs, terminal=(success & ~bad, crash | bad))
     info = info.replace(truncated=(gs.t >= params.max_steps) & ~info.terminated)

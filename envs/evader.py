@@ -1,8 +1,10 @@
 """Evader policies (docs/environment.md 2.2): one-step matrix games `flee` and `advantage` over
-the 15-manoeuvre library with a safety filter, and `straight`, `circle`, `random`."""
+the 15-manoeuvre library with a safety filter, `straight`, `circle`, `random`, and `mix`
+(each episode one of `EVADER_MIX`, drawn at reset)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -10,7 +12,7 @@ import jax.numpy as jnp
 
 from envs.dynamics import N_MANOEUVRES, Aircraft, Control, arccos, euler_substep, library, sin_cos
 from envs.obstacles import Obstacles, nearest_distance
-from envs.params import EnvConfig, EnvParams
+from envs.params import EVADER_MIX, EnvConfig, EnvParams
 
 CIRCLE_BANK = math.pi / 4
 
@@ -104,6 +106,14 @@ def game_choice(
     return filtered_choice(score_fn(p, e), clearance(e, obs_next, params))
 
 
+def _pick(kind_index: jax.Array, values) -> jax.Array:
+    """values[kind_index], elementwise over any batch shape (a chain of selects)."""
+    out = jnp.asarray(values[0])
+    for k, v in enumerate(values[1:], start=1):
+        out = jnp.where(kind_index == k, v, out)
+    return out
+
+
 def evader_control(
     cfg: EnvConfig,
     params: EnvParams,
@@ -113,9 +123,17 @@ def evader_control(
     t: jax.Array,
     index: jax.Array,
     key: jax.Array,
+    kind_index: jax.Array | None = None,
 ) -> tuple[Control, jax.Array]:
-    """The evader's control for this step and its (possibly new) manoeuvre index."""
+    """The evader's control for this step and its (possibly new) manoeuvre index. Under
+    `mix`, `kind_index` (the episode's, `GameState.evader_kind`) picks the kind of
+    `EVADER_MIX`: every kind's control is computed and the episode's taken, so an
+    episode acts bitwise as that kind's env would."""
     kind = cfg.evader
+    if kind == "mix":
+        outs = [evader_control(dataclasses.replace(cfg, evader=k), params, pursuer, evader,
+                               obs, t, index, key) for k in EVADER_MIX]  # fmt: skip
+        return jax.tree.map(lambda *xs: _pick(kind_index, xs), outs[0], *outs[1:])
     if kind == "straight":
         sg, cg = sin_cos(evader.gamma)
         return Control(n_x=sg, nz_cos=cg, nz_sin=0.0), index

@@ -20,6 +20,10 @@ from flax import struct
 
 SCENARIOS = ("pursuit", "spheres_paper", "spheres", "cylinders", "mixed", "dynamic")
 EVADERS = ("flee", "advantage", "straight", "circle", "random")
+# `evader = "mix"`: each episode's evader is one of these, drawn at reset (uniform) and
+# acting exactly as that kind alone; `circle` is left out, so one evader stays unseen by
+# a training that uses the mix (docs/environment.md 2.2)
+EVADER_MIX = ("flee", "advantage", "straight", "random")
 PAPER_SPHERES = 5
 # The pursuer's start altitudes [m] (docs/environment.md 2.1, drawn in envs.core): they must lie
 # outside the altitude danger band, or an episode could start in danger.
@@ -166,7 +170,7 @@ def _check_choice(key: str, value: str, allowed) -> None:
 def validate_config(cfg: EnvConfig) -> None:
     """Raise ValueError naming the setting when `cfg` is out of range."""
     _check_choice("scenario", cfg.scenario, SCENARIOS)
-    _check_choice("evader", cfg.evader, EVADERS)
+    _check_choice("evader", cfg.evader, (*EVADERS, "mix"))
     for key, lo in (("max_obstacles", 0), ("substeps", 1), ("evader_every", 1), ("evader_hold", 1)):
         value = getattr(cfg, key)
         if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= INT32_MAX:

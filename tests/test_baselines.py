@@ -173,15 +173,19 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # the oracle: the reproduction's committed stage results, stored before the key existed
     store = CONFIG.parents[1] / "results" / "reproduce_full" / "results"
     for name in ("negative_reward", "primal_dual"):
-        for sets, found in (((), 8), (("baseline.critic_warmup_chunks=10",), 0)):
+        # recovery.danger_weight (MSMAR's reward, default 1 since those trainings) is
+        # not read by a baseline: its identity leaves it out (the stage's `ignores`)
+        for sets, found in (((), 8), (("recovery.danger_weight=0",), 8),
+                            (("baseline.critic_warmup_chunks=10",), 0)):  # fmt: skip
             cfg = _cfg(f"method={name}", *sets)
             ids = [sweep_store.identity(methods.get(name), cfg, s, 1) for s in range(8)]
             assert sum((store / name / f"{i}.msgpack").is_file() for i in ids) == found
     assert "baseline.critic_warmup_chunks" not in sweep_store.flat(_cfg())
-    # MSMAR's stage 3: recovery.danger_weight at 0 is the reproduction's training, at 1 the
-    # danger_weight sweep's (stored after the key existed)
+    # MSMAR's stage 3: recovery.danger_weight at 0 is the former default's training (stored
+    # before the key existed), at 1 (the default) the danger_weight sweep's
     swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
-    for sets, here, there in (((), 8, 0), (("recovery.danger_weight=1",), 0, 8)):
+    for sets, here, there in ((("recovery.danger_weight=0",), 8, 0), ((), 8, 8),
+                              (("recovery.danger_weight=4",), 0, 8)):  # fmt: skip
         cfg = _cfg(*sets)
         ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here

@@ -43,7 +43,9 @@ RATE_CURVES = ("success", "crash", "danger")  # rates in [0, 1]: bands cut there
 
 
 def training_figure(rep):
-    """Figure 3 of MSMAR's runs."""
+    """Figure 3 of MSMAR's runs: a panel per stage curve whose unit records are in
+    rep.out/units (a stage whose training came from elsewhere into the store has none);
+    None when there is none at all."""
 
     def panel(title, ylabel, stage, metric):
         s = _series(rep, "msmar", stage, metric)
@@ -57,13 +59,14 @@ def training_figure(rep):
         panel("(a') stage 1: capture rate", "captures / finished episodes", "pursuit",
               "success"),  # fmt: skip
         {"title": "(b) stage 2: discriminator loss", "xlabel": "fitting step (Adam)",
-         "ylabel": f"{rep.base.disc.loss} loss", "series": {"MSMAR": {"x": disc[0],
-                                                                       "runs": disc[1]}}},
+         "ylabel": f"{rep.base.disc.loss} loss", "series": {"MSMAR": None if disc is None
+                                                             else {"x": disc[0], "runs": disc[1]}}},
         panel("(c) stage 3: combined agent's reward", "env reward per step", "recovery",
               "reward"),  # fmt: skip
         panel("(d) stage 3: danger", "danger-step fraction", "recovery", "danger"),
     ]  # fmt: skip
-    return rp.curves_figure(panels, "MSMAR training (paper Figure 3)")
+    panels = [p for p in panels if p["series"]["MSMAR"] is not None]
+    return rp.curves_figure(panels, "MSMAR training (paper Figure 3)") if panels else None
 
 
 def ablation_figure(rep):
@@ -203,8 +206,9 @@ def trajectory_figures(rep) -> list:
 def write_all(rep) -> dict:
     """Every figure into rep.out; returns {"files": [paths], "learning_speed": {...},
     "fig2_episodes": {scenario: episode}}."""
-    files = [rp.save(training_figure(rep), rep.out / "fig3_training.png"),
-             rp.save(ablation_figure(rep), rep.out / "fig4_ablation.png")]  # fmt: skip
+    training = training_figure(rep)
+    files = [] if training is None else [rp.save(training, rep.out / "fig3_training.png")]
+    files.append(rp.save(ablation_figure(rep), rep.out / "fig4_ablation.png"))
     baselines = baselines_figure(rep)
     if baselines is not None:
         files.append(rp.save(baselines, rep.out / "fig5_baselines.png"))

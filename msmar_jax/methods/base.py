@@ -50,6 +50,9 @@ class Stage(Protocol):
     name: str  # metrics rows' "stage", the params key of its result
     stream: int  # key stream: STREAMS[name]
     keys: tuple[str, ...]  # config keys (top-level) its result depends on, with earlier stages'
+    # dotted keys inside `keys`' tables that its result does not read, left out of its
+    # identity (e.g. a baseline reads MSMAR's recovery table for its budget only)
+    ignores: tuple[str, ...]
     reads: tuple[str, ...]  # earlier stages whose results it reads (frozen)
     summary_key: str | None  # where evaluation.json keeps its report's summary
     # dotted config keys (or whole tables) whose values reach the stage only through

@@ -181,6 +181,10 @@ class FromPursuitStage(rollout.DDPGStage):
     objective: Objective
     hyper_class: type  # the stage's traced values (`core.traced` fields; a `.ddpg` Hyper)
     keys: tuple[str, ...]
+    # the recovery table sets its budget only (the envs); of the reward terms it does not
+    # read, the one added after baselines were stored is left out (the older ones stay in
+    # the identity, so the committed trainings keep theirs)
+    ignores: tuple[str, ...] = ("recovery.danger_weight",)
     reads: tuple[str, ...] = ("pursuit",)
     summary_key: str | None = None
     progress: tuple[str, ...] = ("success", "crash", "danger")
@@ -259,7 +263,7 @@ def _act_alone(stage_name: str, cfg, params: dict, hyper: dict, obs, g):
 def stage_keys(table: str) -> tuple[str, ...]:
     """The config keys a baseline stage's result depends on, with its own `table` (disc
     and recovery: their budgets set the baseline's)."""
-    return ("train_scenario", "levels", "eval_evader", "disc", "recovery",
+    return ("train_scenario", "train_evader", "levels", "eval_evader", "disc", "recovery",
             "recovery_warmup_chunks", "recovery_chunks_per_level", "baseline",
             "baseline_hyper", table)  # fmt: skip
 

@@ -22,7 +22,7 @@ from msmar_jax.runs import config, run_io, spec
 # identities and evaluation keys of what was stored before stay valid (a committed
 # reproduction is not retrained because a new option appeared).
 NEUTRAL = {"baseline.critic_warmup_chunks": 0, "baseline.anchor_weight": 0.0,
-           "recovery.danger_weight": 0.0}  # fmt: skip
+           "recovery.danger_weight": 0.0, "train_evader": "eval"}  # fmt: skip
 
 
 def flat(cfg) -> dict:
@@ -46,6 +46,13 @@ def _under(key: str, tables) -> bool:
 def stage_keys(method, upto: int) -> set[str]:
     """Top-level keys the result of stage `upto` depends on (its and earlier stages')."""
     return {k for s in method.stages[: upto + 1] for k in s.keys}
+
+
+def _depends(key: str, method, upto: int) -> bool:
+    """Whether stage `upto`'s result depends on the dotted config key: under a stage's
+    `keys` and not among its `ignores`."""
+    stages = method.stages[: upto + 1]
+    return any(key.split(".")[0] in s.keys and not _under(key, s.ignores) for s in stages)
 
 
 def stage_chain(method, upto: int) -> list[str]:
@@ -73,11 +80,10 @@ def identity(method, cfg, seed: int, upto: int) -> str:
     (tests/test_runs_axis.py), so the seed count is not part of it: a 4-seed sweep reuses
     the trainings of an 8-seed reproduction. Under "vmap" the batch width can change the
     last bits, so there it is."""
-    keys = stage_keys(method, upto)
     values = flat(cfg)
     width_free = values.get("runs_axis") == "map"
     items = sorted((k, v) for k, v in values.items()
-                   if k.split(".")[0] in keys and not (width_free and k == "seeds"))  # fmt: skip
+                   if _depends(k, method, upto) and not (width_free and k == "seeds"))  # fmt: skip
     return digest([seed, stage_chain(method, upto), items])
 
 
@@ -86,10 +92,9 @@ def signature(method, cfg, upto: int | None = None) -> str:
     stages' static facts, which are about training: the evaluation's): runs with equal
     signatures share one compiled function."""
     stages = () if upto is None else method.stages[: upto + 1]
-    keys = None if upto is None else stage_keys(method, upto)
     items = sorted(
         (k, v) for k, v in flat(cfg).items()
-        if (keys is None or k.split(".")[0] in keys) and not _under(k, method.traced)
+        if (upto is None or _depends(k, method, upto)) and not _under(k, method.traced)
         and k != "seeds"
     )  # fmt: skip
     chain = [] if upto is None else stage_chain(method, upto)

@@ -71,6 +71,9 @@ class MsmarConfig:
     # behaviour-cloning term toward the scripted lead pursuit (see `pursuit`); 0: the spec's
     pursuit_bc_weight: float = 0.4
     train_scenario: str = "mixed"
+    # the evader of stages 2 and 3 (and the baselines' training): "eval" (eval_evader, the
+    # spec), any of envs.EVADERS, or "mix" (each episode one of envs.EVADER_MIX; a departure)
+    train_evader: str = "eval"
     levels: tuple[int, ...] = (0, 1, 2, 3)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=15)
     recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(crash_penalty=-50.0, bc_weight=0.4)
@@ -102,6 +105,7 @@ class MsmarConfig:
         checks.int_in(self, 1, checks.HORIZON, "demo_horizon")
         checks.one_of(self, "pursuit_evader", envs.EVADERS)
         checks.one_of(self, "eval_evader", envs.EVADERS)
+        checks.one_of(self, "train_evader", ("eval", *envs.EVADERS, "mix"))
         checks.one_of(self, "eval_scenario", envs.SCENARIOS)
         checks.one_of(self, "train_scenario", tuple(s for s in envs.SCENARIOS if s != "pursuit"))
         if len(self.eval_pursuit_evaders) > checks.LISTS:
@@ -151,7 +155,8 @@ class MsmarConfig:
         return envs.make("pursuit", evader=self.pursuit_evader, max_obstacles=0)
 
     def train_env(self) -> envs.PursuitEnv:
-        return envs.make(self.train_scenario, evader=self.eval_evader,
+        evader = self.eval_evader if self.train_evader == "eval" else self.train_evader
+        return envs.make(self.train_scenario, evader=evader,
                          max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
 
     def eval_env(self, scenario: str | None = None, evader: str | None = None):

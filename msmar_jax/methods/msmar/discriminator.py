@@ -182,7 +182,8 @@ class DiscriminatorStage:
 
     name: str = "disc"
     stream: int = STREAMS["disc"]
-    keys: tuple[str, ...] = ("train_scenario", "levels", "disc", "eval_evader")
+    keys: tuple[str, ...] = ("train_scenario", "levels", "disc", "eval_evader", "train_evader")
+    ignores: tuple[str, ...] = ()
     reads: tuple[str, ...] = ("pursuit",)
     summary_key: str | None = "discriminator"
     progress: tuple[str, ...] = ("disc_loss", "false_alarm", "missed_danger")

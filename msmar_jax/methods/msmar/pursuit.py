@@ -87,6 +87,7 @@ class PursuitStage(rollout.DDPGStage):
         "seeds", "runs_axis", "chunk_steps", "pursuit_evader", "pursuit", "pursuit_hyper",
         "pursuit_warmup_chunks", "pursuit_demo", "pursuit_chunks", "pursuit_bc_weight",
     )  # fmt: skip
+    ignores: tuple[str, ...] = ()
     reads: tuple[str, ...] = ()
     summary_key: str | None = None
     progress: tuple[str, ...] = ("success", "crash", "critic_loss")

@@ -185,6 +185,7 @@ class RecoveryStage(rollout.DDPGStage):
         "recovery", "recovery_hyper", "switch", "recovery_warmup_chunks", "recovery_demo",
         "demo_horizon", "recovery_chunks_per_level",
     )  # fmt: skip
+    ignores: tuple[str, ...] = ()
     reads: tuple[str, ...] = ("pursuit", "disc")
     summary_key: str | None = None
     progress: tuple[str, ...] = (

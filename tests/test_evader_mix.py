@@ -1,0 +1,93 @@
+"""`evader = "mix"` (docs/environment.md 2.2): each episode draws its evader kind at reset
+from a stream of its own, and then acts bitwise as the env of that kind alone (the
+oracle: the single-kind envs, each checked against the NumPy reference elsewhere)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import envs
+
+EPISODES = 64
+
+
+def _starts(env, n):
+    return jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), n))
+
+
+@pytest.mark.parametrize("scenario", ["mixed", "spheres_paper"])
+def test_an_episode_of_the_mix_acts_as_its_kind_alone(scenario):
+    mix = envs.make(scenario, evader="mix")
+    starts = _starts(mix, EPISODES)
+    kinds = np.asarray(starts.pipeline_state.evader_kind)
+    assert set(kinds.tolist()) == set(range(len(envs.EVADER_MIX)))  # every kind drawn
+    actions = jax.random.uniform(jax.random.PRNGKey(5), (12, EPISODES, 3), minval=-1, maxval=1)
+
+    def roll(env, state):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.obs, s.reward, s.pipeline_state.evader_index)
+
+        return jax.lax.scan(body, state, actions)[1]
+
+    got = roll(mix, starts)
+    for k, name in enumerate(envs.EVADER_MIX):
+        alone = envs.make(scenario, evader=name)
+        # the same start without the kind: every other draw of the reset is the mix's
+        state = _starts(alone, EPISODES)
+        same = jax.tree.map(np.asarray, state.pipeline_state.replace(evader_kind=None))
+        for a, b in zip(jax.tree.leaves(same),
+                        jax.tree.leaves(starts.pipeline_state.replace(evader_kind=None)),
+                        strict=True):  # fmt: skip
+            np.testing.assert_array_equal(a, np.asarray(b))
+        want = roll(alone, state)
+        rows = kinds == k
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_array_equal(np.asarray(g)[:, rows], np.asarray(w)[:, rows])
+
+
+def test_the_kinds_are_drawn_uniformly_and_redrawn_at_each_reset():
+    mix = envs.make("mixed", evader="mix")
+    kinds = np.asarray(_starts(mix, 4000).pipeline_state.evader_kind)
+    counts = np.bincount(kinds, minlength=len(envs.EVADER_MIX))
+    assert stats.chisquare(counts).pvalue > 1e-3, counts
+    # a fresh start after an episode ends draws its kind again (auto-reset from the
+    # env's own key): over many restarts every kind comes back
+    state = _starts(mix, 8)
+    seen = set()
+    for i in range(20):
+        state = state.replace(pipeline_state=state.pipeline_state.replace(
+            key=jax.vmap(jax.random.fold_in, (0, None))(state.pipeline_state.key, i)))  # fmt: skip
+        done = state.replace(done=jnp.ones(8))
+        fresh = envs.brax_env._restart_done(mix, done, None)
+        seen |= set(np.asarray(fresh.pipeline_state.evader_kind).tolist())
+    assert seen == set(range(len(envs.EVADER_MIX)))
+
+
+def test_only_the_mix_carries_a_kind_and_circle_stays_unseen():
+    flee = envs.make("mixed", evader="flee").reset(jax.random.PRNGKey(0))
+    assert flee.pipeline_state.evader_kind is None
+    assert "circle" in envs.EVADERS and "circle" not in envs.EVADER_MIX
+    with pytest.raises(ValueError, match="evader='mixx' is not one of .*mix"):
+        envs.make("mixed", evader="mixx")
+
+
+def test_train_evader_sets_the_training_env_only():
+    from msmar_jax import methods
+    from msmar_jax.cli import DEFAULT_CONFIG
+    from msmar_jax.runs import config, sweep_store
+
+    cfg = config.load(DEFAULT_CONFIG, "quick", ["train_evader=mix"])
+    assert cfg.train_env().config.evader == "mix" and cfg.eval_env().config.evader == "flee"
+    default = config.load(DEFAULT_CONFIG, "quick")
+    assert default.train_env().config.evader == default.eval_evader == "flee"
+    # stages 2 and 3 are new trainings under the mix, stage 1 is shared
+    msmar = methods.get("msmar")
+    same = [sweep_store.identity(msmar, c, 0, i) for c in (cfg, default) for i in range(3)]
+    assert same[0] == same[3] and same[1] != same[4] and same[2] != same[5]
+    with pytest.raises(config.ConfigError, match="train_evader='mixed' must be one of"):
+        config.load(DEFAULT_CONFIG, "quick", ["train_evader=mixed"])
