@@ -67,6 +67,7 @@ fit_steps = 20
 
 [recovery]
 bc_weight = 0.0  # the cloned shield's compile time; bc is tested in test_learners
+danger_weight = 0.0  # the recorded fixtures' stage 3; the danger term: test_learners
 
 [recovery.ddpg]
 actor_hidden = [16]

@@ -76,7 +76,9 @@ class MsmarConfig:
     train_evader: str = "eval"
     levels: tuple[int, ...] = (0, 1, 2, 3)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=15)
-    recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(crash_penalty=-50.0, bc_weight=0.4)
+    recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(
+        crash_penalty=-50.0, bc_weight=0.4, danger_weight=1.0
+    )
     recovery_hyper: ddpg.HyperConfig = ddpg.HyperConfig(actor_lr=1e-4, gamma=0.95)
     switch: SwitchConfig = SwitchConfig()
     recovery_warmup_chunks: int = 4
