@@ -100,6 +100,19 @@ def _late_loop_errors_dropped():
     sys.unraisablehook = previous
 
 
+def on_one_device(tree):
+    """`tree`'s ShapeDtypeStructs, those without a sharding given the first local
+    device's."""
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def give(a):
+        if isinstance(a, jax.ShapeDtypeStruct) and a.sharding is None:
+            return jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=here)
+        return a
+
+    return jax.tree.map(give, tree)
+
+
 class Checkpoints:
     """The checkpoints of one run directory; `keep` are steps never deleted (stage ends,
     so later runs can start from this run's stages: `msmar train --from`)."""
@@ -144,9 +157,11 @@ class Checkpoints:
         return meta["meta"]
 
     def read_state(self, mngr, step: int, target: dict) -> dict:
-        """The state saved at `step`, restored against the abstract `target`."""
+        """The state saved at `step`, restored against the abstract `target`; a leaf
+        without a sharding is read onto the first local device, whatever devices wrote
+        it (orbax otherwise refuses a checkpoint written on another device count)."""
         try:
-            args = ocp.args.StandardRestore(flat_nonempty(target))
+            args = ocp.args.StandardRestore(flat_nonempty(on_one_device(target)))
             restored = mngr.restore(step, args=ocp.args.Composite(state=args))
             return dict(unflat(target, restored["state"]))
         except Exception as exc:
