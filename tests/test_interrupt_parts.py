@@ -87,7 +87,8 @@ def test_a_checkpoint_written_on_two_devices_is_read_on_one(tmp_path):
     """A state sharded over 2 host devices, saved, then read in a 1-device process
     against a target without a sharding (what a resume on another device count asks):
     the values come back exactly (orbax alone refuses the other topology)."""
-    save = _python(f"""
+    save = _python(
+        f"""
         import msmar_jax, jax, numpy as np, pathlib
         from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
         from msmar_jax.runs.checkpoint import Checkpoints
@@ -97,15 +98,20 @@ def test_a_checkpoint_written_on_two_devices_is_read_on_one(tmp_path):
                            NamedSharding(mesh, P("runs")))
         ck = Checkpoints(pathlib.Path({str(tmp_path)!r}), keep=[1])
         ck.save(ck.manager(), 1, {{"w": w}}, {{"done": 1}})
-    """, env={**os.environ, "MSMAR_DEVICES": "2"})
+    """,
+        env={**os.environ, "MSMAR_DEVICES": "2"},
+    )
     assert save.returncode == 0, save.stderr[-3000:]
-    read = _python(f"""
+    read = _python(
+        f"""
         import msmar_jax, jax, numpy as np, pathlib
         from msmar_jax.runs.checkpoint import Checkpoints
         assert len(jax.devices()) == 1
         ck = Checkpoints(pathlib.Path({str(tmp_path)!r}), keep=[1])
         target = {{"w": jax.ShapeDtypeStruct((4, 3), np.float32)}}
         print("W", np.asarray(ck.read_state(ck.manager(), 1, target)["w"]).ravel().tolist())
-    """, env={**os.environ, "MSMAR_DEVICES": "1"})
+    """,
+        env={**os.environ, "MSMAR_DEVICES": "1"},
+    )
     assert read.returncode == 0, read.stderr[-3000:]
     assert f"W {[float(i) for i in range(12)]}" in read.stdout, read.stdout
