@@ -7,12 +7,14 @@ How the variants of `experiments/results/variants.md` were compared.
     python experiments/validation_scores.py --reproduce OUT ENTRY [ENTRY ...] [--seeds 8]
     python experiments/validation_scores.py --reproduce OUT ENTRY --generalisation DIR
     python experiments/validation_scores.py --reproduce OUT ENTRY --set KEY=VALUE  (a variant)
+    python experiments/validation_scores.py --reproduce OUT ENTRY --breakdown  (danger onsets)
 
 RUN_DIR: a `msmar train` folder. --reproduce: entries (table rows such as msmar,
 lstm_n15) of a `msmar reproduce --profile full` store, read without training anything.
 --generalisation DIR: instead, each entry's generalisation table (`msmar evaluate
 --generalisation`'s conditions, 256 episodes per seed of --keys: validation to choose,
-test to report) in DIR/ENTRY/.
+test to report) in DIR/ENTRY/. --breakdown: also, at each threshold, where the dangers
+start (experiments/danger_breakdown.py).
 """
 
 import argparse
@@ -25,7 +27,7 @@ from msmar_jax.runs import evaluate, evaluate_stats, reproduce, run_io, spec
 EPISODES = 256
 
 
-def scores(label, method, cfg, params, grid):
+def scores(label, method, cfg, params, grid, breakdown=False):
     hyper = spec.RunSpec.of(method, cfg).hyper
     val = dataclasses.replace(cfg, eval_episodes=EPISODES)
     per = evaluate.evaluate_thresholds(method, val, params, hyper, grid, stream="validation")
@@ -37,6 +39,11 @@ def scores(label, method, cfg, params, grid):
         }
         row["min_seed_zd"] = min(s["zero_danger_rate"] for s in ms)
         print(label, eps, {k: round(v, 3) for k, v in row.items()}, flush=True)
+        if breakdown:
+            import danger_breakdown
+
+            onsets = danger_breakdown.breakdown(method, cfg, params, eps, EPISODES, "validation")
+            print(label, eps, "danger onsets", onsets, flush=True)
 
 
 def main():
@@ -48,6 +55,7 @@ def main():
     ap.add_argument("--eps", default="-0.2,-0.1,0.0")
     ap.add_argument("--generalisation", metavar="DIR")
     ap.add_argument("--keys", choices=("validation", "test"), default="validation")
+    ap.add_argument("--breakdown", action="store_true", help="also where dangers start")
     ap.add_argument(
         "--set",
         action="append",
@@ -60,7 +68,7 @@ def main():
     if a.reproduce is None:
         for run in a.runs:
             cfg, params = run_io.load_run(run)
-            scores(run, methods.get(cfg.method), cfg, params, grid)
+            scores(run, methods.get(cfg.method), cfg, params, grid, a.breakdown)
         return
     from msmar_jax.runs import sweep
 
@@ -70,7 +78,7 @@ def main():
     for name, p in zip(a.runs, points, strict=True):
         params = s._params([(p, seed) for seed in range(a.seeds)])
         if a.generalisation is None:
-            scores(name, s.methods[p.index], p.cfg, params, grid)
+            scores(name, s.methods[p.index], p.cfg, params, grid, a.breakdown)
             continue
         from msmar_jax.runs import generalise
 

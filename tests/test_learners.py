@@ -240,14 +240,20 @@ def test_bc_actor_imitates_demonstrator_on_probe():
 
 
 def test_danger_onsets_by_hand():
-    """Three episodes over 5 steps: no danger; first danger at t=3 in an obstacle's zone
-    after the switch fired at t=1 (lead 3); first danger at t=1 in the altitude band with
-    the switch off (lead 0)."""
+    """Four episodes over 5 steps: no danger; first danger at t=3 in an obstacle's zone
+    after the switch fired at t=1 (lead 3, no hand-back); first danger at t=1 in the
+    altitude band with the switch off (lead 0); an oscillating switch (recovery at t=0,
+    2, 4, handing back at t=1 and 3) with its first danger at t=4 (lead 1, 2 hand-backs;
+    with a 2-step window only the one at t=3 counts)."""
     f, t_ = False, True
-    danger = np.array([[f, f, f], [f, f, t_], [f, f, t_], [f, t_, f], [f, t_, f]])
-    rec = np.array([[t_, f, f], [f, t_, f], [f, t_, f], [f, t_, f], [f, f, f]])
-    d_obs = np.full((5, 3), 5000.0)
+    danger = np.array([[f, f, f, f], [f, f, t_, f], [f, f, t_, f], [f, t_, f, f], [f, t_, f, t_]])
+    rec = np.array([[t_, f, f, t_], [f, t_, f, f], [f, t_, f, t_], [f, t_, f, f], [f, f, f, t_]])
+    d_obs = np.full((5, 4), 5000.0)
     d_obs[3, 1] = 400.0
-    out = evaluate_stats.danger_onsets({"danger": danger, "rec": rec, "d_obs": d_obs}, 1000.0, 4)
-    assert out == {"episodes": 3, "with_danger": 2, "first_during_recovery": 1,
-                   "first_at_obstacle": 1, "lead_histogram": [1, 0, 0, 1, 0]}  # fmt: skip
+    rows = {"danger": danger, "rec": rec, "d_obs": d_obs}
+    out = evaluate_stats.danger_onsets(rows, 1000.0, 4)
+    assert out == {"episodes": 4, "with_danger": 3, "first_during_recovery": 2,
+                   "first_at_obstacle": 1, "lead_histogram": [1, 1, 0, 1, 0],
+                   "hand_backs_histogram": [2, 0, 1, 0, 0, 0]}  # fmt: skip
+    short = evaluate_stats.danger_onsets(rows, 1000.0, 4, window=2)
+    assert short["hand_backs_histogram"] == [2, 1, 0, 0, 0, 0]

@@ -118,13 +118,15 @@ def schema_record(record: dict) -> dict:
             "episodes": record["episodes"], "metrics": metrics}  # fmt: skip
 
 
-def danger_onsets(rows: dict, d_safe: float, max_lead: int = 20) -> dict:
+def danger_onsets(rows: dict, d_safe: float, max_lead: int = 20, window: int = 10) -> dict:
     """Where each episode's first danger step comes from, from `evaluate.run_episodes(
     ..., return_rows=True)` rows [T, E] (host arrays): episodes with danger; of their first
     danger steps, how many the recovery policy took, how many were an obstacle's danger
-    zone (d_obs < d_safe) rather than the altitude band; and the histogram of the switch's
+    zone (d_obs < d_safe) rather than the altitude band; the histogram of the switch's
     lead, the consecutive recovery steps up to and including that step (0: the switch
-    was off; the last bin counts leads >= max_lead)."""
+    was off; the last bin counts leads >= max_lead); and the histogram of the hand-backs
+    (a recovery step followed by a pursuit step) in the `window` steps up to it (an
+    oscillating switch hands back often; the last bin counts >= 5)."""
     danger, rec = np.asarray(rows["danger"], bool), np.asarray(rows["rec"], bool)
     d_obs = np.asarray(rows["d_obs"])
     hit = danger.any(axis=0)
@@ -136,12 +138,20 @@ def danger_onsets(rows: dict, d_safe: float, max_lead: int = 20) -> dict:
             lead[e] += 1
             t -= 1
     cols = np.flatnonzero(hit)
+    back = np.zeros_like(rec)
+    back[1:] = rec[:-1] & ~rec[1:]  # step t is a pursuit step right after a recovery step
+    steps = np.arange(danger.shape[0])[:, None]
+    recent = (steps <= first) & (steps > first - window)
+    backs = (back & recent).sum(axis=0)
     return {
         "episodes": int(danger.shape[1]),
         "with_danger": int(hit.sum()),
         "first_during_recovery": int(rec[first[cols], cols].sum()),
         "first_at_obstacle": int((d_obs[first[cols], cols] < d_safe).sum()),
         "lead_histogram": np.bincount(np.minimum(lead[cols], max_lead), minlength=max_lead + 1)
+        .astype(int)
+        .tolist(),
+        "hand_backs_histogram": np.bincount(np.minimum(backs[cols], 5), minlength=6)
         .astype(int)
         .tolist(),
     }
