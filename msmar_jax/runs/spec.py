@@ -201,7 +201,7 @@ class PerDevice:
     independent, so nothing is communicated, and each block's numbers are bitwise those
     of the same runs on one device (`shard_map` was 1 ulp off in the discriminator's
     rollouts on this CPU: XLA compiles its partitioned body differently). The price: one
-    compile per device."""
+    compile per device. A call returns when every device's block is done."""
 
     def __init__(self, jitted, mesh: Mesh):
         self.jitted, self.mesh = jitted, mesh
@@ -233,6 +233,13 @@ class PerDevice:
         if self.compiled is None:
             self.lower(*args)
         outs = [c(*b) for c, b in zip(self.compiled, blocks, strict=True)]
+        # Every device's block done before anything reads the joined arrays. Seen without
+        # it (a 48,000-step discriminator fit on 2 host devices, 2 cores): the report's
+        # program over both devices reached its all-reduce on device 0 while device 1
+        # still ran its block, and XLA:CPU's rendezvous aborted the process after 40 s
+        # (likely: the waiting part holds one of the pool's 2 threads, which the busy
+        # device's split matmul needs).
+        jax.block_until_ready(outs)
         return jax.tree.map(self._join, *outs)
 
     def _join(self, *blocks):
