@@ -1,32 +1,58 @@
-"""Rename a reproduction's stored results to the training identities without the seed
-count (`runs.sweep_store.identity`, since the change that lets a 4-seed sweep reuse an
-8-seed reproduction's trainings under runs_axis "map").
+"""Rename a reproduction's stored results to today's training identities
+(`runs.sweep_store.identity`) from those of an older rule:
 
-    python experiments/migrate_store_ids.py OUT [--config C] [--profile P] [--seeds N]
-                                            [--set K=V ...] [--dry-run]
+- `--rule seeds` (the first): identities without the seed count, since the change that
+  lets a 4-seed sweep reuse an 8-seed reproduction's trainings under runs_axis "map";
+- `--rule disc`: the baselines' identities without the discriminator's fitting fields
+  (`methods.from_pursuit.DISC_FIT`, which a baseline does not read), since the change that
+  lets a discriminator change keep the trained baselines.
 
-OUT is a `msmar reproduce` folder made before that change with the same config, profile,
-seeds and --set. Each training result `results/<stage>/<old>.msgpack`, each evaluation
-`results/<stream>/<old>.json` and each run id in `units/*/unit.json` moves to its new
-identity; files that are not the reproduction's are left alone. Prints what it renames."""
+    python experiments/migrate_store_ids.py OUT --rule seeds|disc [--config C] [--profile P]
+                                            [--seeds N] [--set K=V ...] [--dry-run]
+
+OUT is a `msmar reproduce` folder made under the older rule with the same config, profile,
+seeds and --set (for `disc`: run it with the discriminator's values the stored
+trainings were made with, e.g. --set disc.fit_steps=4000). Each training result
+`results/<stage>/<old>.msgpack`, each evaluation `results/<stream>/<old>.json` and each
+run id in `units/*/unit.json` moves to its new identity; files that are not the
+reproduction's are left alone. Prints what it renames."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
+from msmar_jax.methods import from_pursuit
 from msmar_jax.runs import reproduce, run_io, sweep, sweep_store
 
 
-def old_identity(method, cfg, seed: int, upto: int) -> str:
-    """The identity before the change: every stage key, the seed count included."""
+def seeds_identity(method, cfg, seed: int, upto: int) -> str:
+    """The identity before the seeds change: every stage key, the seed count included."""
     keys = sweep_store.stage_keys(method, upto) | {"seeds"}
     items = sorted((k, v) for k, v in sweep_store.flat(cfg).items() if k.split(".")[0] in keys)
     return sweep_store.digest([seed, sweep_store.stage_chain(method, upto), items])
 
 
-def renames(rep: reproduce.Reproduction) -> tuple[dict, dict]:
+def disc_identity(method, cfg, seed: int, upto: int) -> str:
+    """The identity before the disc change: a baseline's stage ignoring only what it
+    ignored then (the discriminator's fitting fields in its identity)."""
+    fit = {f"disc.{k}" for k in from_pursuit.DISC_FIT}
+
+    def before(stage):
+        if not isinstance(stage, from_pursuit.FromPursuitStage):
+            return stage
+        return dataclasses.replace(stage, ignores=tuple(k for k in stage.ignores if k not in fit))
+
+    older = dataclasses.replace(method, stages=tuple(before(s) for s in method.stages))
+    return sweep_store.identity(older, cfg, seed, upto)
+
+
+RULES = {"seeds": seeds_identity, "disc": disc_identity}
+
+
+def renames(rep: reproduce.Reproduction, old_identity=seeds_identity) -> tuple[dict, dict]:
     """({old training id: new}, {old evaluation file name: new}) of every entry x seed."""
     names = reproduce.needed("all", rep.entries)
     points = rep.points(names)
@@ -50,6 +76,7 @@ def renames(rep: reproduce.Reproduction) -> tuple[dict, dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out")
+    ap.add_argument("--rule", choices=sorted(RULES), required=True)
     ap.add_argument("--config", default="experiments/configs/msmar.toml")
     ap.add_argument("--profile", default="full")
     ap.add_argument("--seeds", type=int, default=None)
@@ -57,7 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dry-run", action="store_true")
     a = ap.parse_args(argv)
     rep = reproduce.Reproduction(a.config, a.profile, a.seeds, a.out, a.sets, progress=False)
-    ids, evals = renames(rep)
+    ids, evals = renames(rep, RULES[a.rule])
     moved = 0
     for path in sorted((rep.out / "results").glob("*/*")):
         table = evals if path.suffix == ".json" else ids

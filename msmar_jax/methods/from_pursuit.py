@@ -58,6 +58,12 @@ class BaselineConfig:
         return self.anchor_weight > 0.0
 
 
+# The discriminator's fields a baseline does not read (it reads rollout_envs and
+# rollout_steps for its budget, max_obstacles through the recovery learner's slots).
+DISC_FIT = ("n_heads", "hidden", "encoder", "loss", "rollout_noise", "batch_size",
+            "fit_steps", "lr", "target", "gamma_s", "td_tau", "td_refresh")  # fmt: skip
+
+
 @dataclasses.dataclass(frozen=True)
 class FromPursuitConfig(MsmarConfig):
     """MSMAR's config (whose stage 1 and budgets the baselines share) and the baseline
@@ -183,8 +189,11 @@ class FromPursuitStage(rollout.DDPGStage):
     keys: tuple[str, ...]
     # the recovery table sets its budget only (the envs); of the reward terms it does not
     # read, the one added after baselines were stored is left out (the older ones stay in
-    # the identity, so the committed trainings keep theirs)
-    ignores: tuple[str, ...] = ("recovery.danger_weight",)
+    # the identity, so the committed trainings keep theirs). Of the disc table only the
+    # rollouts' size (the budget) and the obstacle slots are read: a change to how the
+    # discriminator is fitted does not retrain a baseline (`DISC_FIT`; the committed
+    # trainings were renamed to this rule by experiments/migrate_store_ids.py --rule disc)
+    ignores: tuple[str, ...] = ("recovery.danger_weight", *(f"disc.{k}" for k in DISC_FIT))
     reads: tuple[str, ...] = ("pursuit",)
     summary_key: str | None = None
     progress: tuple[str, ...] = ("success", "crash", "danger")
