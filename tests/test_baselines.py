@@ -173,23 +173,31 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # the oracle: the reproduction's committed stage results, stored before the key existed
     store = CONFIG.parents[1] / "results" / "reproduce_full" / "results"
     for name in ("negative_reward", "primal_dual"):
-        # recovery.danger_weight (MSMAR's reward, default 1 since those trainings) is
-        # not read by a baseline: its identity leaves it out (the stage's `ignores`)
+        # recovery.danger_weight (MSMAR's reward, default 1 since those trainings) and how
+        # the discriminator is fitted (disc.fit_steps, 48,000 since) are not read by a
+        # baseline: its identity leaves them out (the stage's `ignores`); the size of the
+        # discriminator's rollouts is its budget, so it is in
         for sets, found in (((), 8), (("recovery.danger_weight=0",), 8),
+                            (("disc.fit_steps=4000", "disc.lr=3e-4"), 8),
+                            (("disc.rollout_envs=128",), 0),
                             (("baseline.critic_warmup_chunks=10",), 0)):  # fmt: skip
             cfg = _cfg(f"method={name}", *sets)
             ids = [sweep_store.identity(methods.get(name), cfg, s, 1) for s in range(8)]
             assert sum((store / name / f"{i}.msgpack").is_file() for i in ids) == found
     assert "baseline.critic_warmup_chunks" not in sweep_store.flat(_cfg())
-    # MSMAR's stage 3: recovery.danger_weight at 0 is the former default's training (stored
-    # before the key existed), at 1 (the default) the danger_weight sweep's
+    # MSMAR's stage 3 on the former discriminator (4,000 fit steps): recovery.danger_weight
+    # at 0 is the former default's training (stored before the key existed), at 1 the
+    # danger_weight sweep's; on today's (48,000) the store holds the default's only
     swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
     for sets, here, there in ((("recovery.danger_weight=0",), 8, 0), ((), 8, 8),
                               (("recovery.danger_weight=4",), 0, 8)):  # fmt: skip
-        cfg = _cfg(*sets)
+        cfg = _cfg("disc.fit_steps=4000", *sets)
         ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
         assert sum((swept / f"{i}.msgpack").is_file() for i in ids) == there
+    for sets, here in (((), 8), (("recovery.danger_weight=0",), 0)):
+        ids = [sweep_store.identity(methods.get("msmar"), _cfg(*sets), s, 2) for s in range(8)]
+        assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
 
 
 def test_the_baselines_get_msmars_stage_two_and_three_env_steps():

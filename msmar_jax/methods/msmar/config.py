@@ -75,7 +75,9 @@ class MsmarConfig:
     # spec), any of envs.EVADERS, or "mix" (each episode one of envs.EVADER_MIX; a departure)
     train_evader: str = "eval"
     levels: tuple[int, ...] = (0, 1, 2, 3)
-    disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(n_heads=15)
+    disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(
+        n_heads=15, fit_steps=48000
+    )
     recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(
         crash_penalty=-50.0, bc_weight=0.4, danger_weight=1.0
     )
