@@ -76,6 +76,36 @@ def test_overrides_land_after_the_level():
         assert a.dtype == b.dtype
 
 
+def test_level_obstacles_train_a_level_as_crowded_as_a_condition():
+    """`level_obstacles` sets each training level's obstacle count (the oracle: the params
+    a generalisation condition builds for the same count); stage 1 is shared, stages 2-3
+    are new trainings, and the default's identities leave the key out."""
+    from msmar_jax import methods
+    from msmar_jax.methods.msmar import recovery
+    from msmar_jax.runs import sweep_store
+
+    crowded = config.load("experiments/configs/msmar.toml", "quick",
+                          ["level_obstacles=[2, 4, 8, 16]"])  # fmt: skip
+    got = crowded.level_params(3)
+    env = crowded.train_env()
+    want = envs.override_params(env.config, envs.curriculum_params(env.params, 3), n_obstacles=16)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert a.dtype == b.dtype
+    assert int(CFG.level_params(3).n_obstacles) == envs.CURRICULUM[3][0] == 12
+    assert recovery.obstacle_slots(crowded) == 16 > recovery.obstacle_slots(CFG) == 12
+    msmar = methods.get("msmar")
+    ids = [[sweep_store.identity(msmar, c, 0, i) for i in range(3)] for c in (crowded, CFG)]
+    assert ids[0][0] == ids[1][0] and ids[0][1] != ids[1][1] and ids[0][2] != ids[1][2]
+    assert "level_obstacles" not in sweep_store.flat(CFG)
+    bad = {"[2, 4, 8]": "level_obstacles must be empty or hold 4 counts",
+           "[2, 4, 8, 17]": "too few obstacle slots"}  # fmt: skip
+    for value, needle in bad.items():
+        sets = [f"level_obstacles={value}"]
+        with pytest.raises(config.ConfigError, match=needle):
+            config.load("experiments/configs/msmar.toml", "quick", sets)
+
+
 def _row(crash, success):
     """A row whose paired differences are given (mean, lo, hi) per metric."""
 

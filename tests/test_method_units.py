@@ -4,6 +4,7 @@ and fit, and `load_policy` against the trainer's evaluation policy."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import tomllib
 
@@ -235,6 +236,20 @@ def test_fit_regresses_to_a_constant_and_lr_zero_changes_nothing():
 
     same, _ = fit(key, dc, data, d0, jnp.float32(0.0))
     jax.tree.map(np.testing.assert_array_equal, same, d0)
+
+    # lr_decay = "cosine": the closed form lr (1 + cos(pi t / T)) / 2, the same first
+    # step (lr at t = 0: the first two losses agree), then smaller steps.
+    cos = dataclasses.replace(dc, lr_decay="cosine")
+    t = np.arange(dc.fit_steps)
+    want = 1e-2 * (1 + np.cos(np.pi * t / dc.fit_steps)) / 2
+    np.testing.assert_allclose(
+        discriminator.step_lrs(cos, 1e-2, dc.fit_steps), want, rtol=1e-5, atol=1e-9
+    )
+    np.testing.assert_array_equal(discriminator.step_lrs(dc, 1e-2, 3), np.full(3, np.float32(1e-2)))
+    decayed, cos_losses = fit(key, cos, data, d0, jnp.float32(1e-2))
+    assert np.asarray(cos_losses)[0] == losses[0] and np.asarray(cos_losses)[2] != losses[2]
+    pred_cos = np.asarray(discriminator.predict(dc, decayed, x))
+    assert np.abs(pred_cos - c).max() < 0.25 * np.abs(pred0 - c).max()
 
 
 # ------------------------------------------- 4. load_policy vs the trainer's policy

@@ -28,7 +28,6 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-import envs
 from msmar_jax.core import checks, ddpg, rollout, traced
 from msmar_jax.methods.base import Block, Policy
 from msmar_jax.methods.msmar.config import MsmarConfig
@@ -61,7 +60,7 @@ class BaselineConfig:
 # The discriminator's fields a baseline does not read (it reads rollout_envs and
 # rollout_steps for its budget, max_obstacles through the recovery learner's slots).
 DISC_FIT = ("n_heads", "hidden", "encoder", "loss", "rollout_noise", "batch_size",
-            "fit_steps", "lr", "target", "gamma_s", "td_tau", "td_refresh")  # fmt: skip
+            "fit_steps", "lr", "lr_decay", "target", "gamma_s", "td_tau", "td_refresh")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,7 +214,7 @@ class FromPursuitStage(rollout.DDPGStage):
 
     def init(self, cfg, key, hyper) -> rollout.Runner:
         env = cfg.train_env()
-        first = envs.curriculum_params(env.params, cfg.levels[0])
+        first = cfg.level_params(cfg.levels[0])
         k_init, k_learner = jax.random.split(key)
         example = functools.partial(self._example, cfg)
         runner = rollout.init_runner(k_init, env, cfg.baseline.ddpg, first, example)
@@ -240,7 +239,7 @@ class FromPursuitStage(rollout.DDPGStage):
         return hyper[self.name].ddpg, None
 
     def env_params(self, cfg, level):
-        return envs.curriculum_params(cfg.train_env().params, level)
+        return cfg.level_params(level)
 
     def ddpg_config(self, cfg) -> ddpg.DDPGConfig:
         return cfg.baseline.ddpg
@@ -272,8 +271,8 @@ def _act_alone(stage_name: str, cfg, params: dict, hyper: dict, obs, g):
 def stage_keys(table: str) -> tuple[str, ...]:
     """The config keys a baseline stage's result depends on, with its own `table` (disc
     and recovery: their budgets set the baseline's)."""
-    return ("train_scenario", "train_evader", "levels", "eval_evader", "disc", "recovery",
-            "recovery_warmup_chunks", "recovery_chunks_per_level", "baseline",
+    return ("train_scenario", "train_evader", "levels", "level_obstacles", "eval_evader",
+            "disc", "recovery", "recovery_warmup_chunks", "recovery_chunks_per_level", "baseline",
             "baseline_hyper", table)  # fmt: skip
 
 

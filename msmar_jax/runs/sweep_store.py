@@ -22,7 +22,8 @@ from msmar_jax.runs import config, run_io, spec
 # identities and evaluation keys of what was stored before stay valid (a committed
 # reproduction is not retrained because a new option appeared).
 NEUTRAL = {"baseline.critic_warmup_chunks": 0, "baseline.anchor_weight": 0.0,
-           "recovery.danger_weight": 0.0, "train_evader": "eval"}  # fmt: skip
+           "recovery.danger_weight": 0.0, "train_evader": "eval",
+           "disc.lr_decay": "constant", "level_obstacles": ()}  # fmt: skip
 
 
 def flat(cfg) -> dict:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
+
 import envs
 from msmar_jax.core import checks, ddpg
 from msmar_jax.methods.msmar import discriminator, recovery
@@ -75,6 +77,10 @@ class MsmarConfig:
     # spec), any of envs.EVADERS, or "mix" (each episode one of envs.EVADER_MIX; a departure)
     train_evader: str = "eval"
     levels: tuple[int, ...] = (0, 1, 2, 3)
+    # the obstacle count of each curriculum level of stages 2-3 and the baselines' training
+    # (empty: envs.CURRICULUM's 2, 4, 8, 12, the spec; e.g. [2, 4, 8, 16] trains the last
+    # level at the slot limit, a departure)
+    level_obstacles: tuple[int, ...] = ()
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(
         n_heads=15, fit_steps=48000
     )
@@ -120,6 +126,12 @@ class MsmarConfig:
                     f"eval_pursuit_evaders: {checks.show(e)} must be one of {envs.EVADERS}"
                 )
         checks.int_in(self, 0, len(envs.CURRICULUM) - 1, "levels", max_len=checks.LISTS)
+        if self.level_obstacles:
+            checks.int_in(self, 0, checks.OBSTACLES, "level_obstacles", max_len=checks.LISTS)
+        if self.level_obstacles and len(self.level_obstacles) != len(envs.CURRICULUM):
+            raise ValueError(f"level_obstacles must be empty or hold {len(envs.CURRICULUM)} "
+                             f"counts (one per curriculum level), not "
+                             f"{len(self.level_obstacles)}")  # fmt: skip
         if self.pursuit.max_obstacles != 0 or self.pursuit.encoder is not None:
             raise ValueError("pursuit.max_obstacles must be 0 and pursuit.encoder none "
                              "(the pursuit policy sees the ego features only)")  # fmt: skip
@@ -148,12 +160,24 @@ class MsmarConfig:
             except ValueError as exc:
                 raise ValueError(f"recovery.ddpg.max_obstacles={slots}: too few obstacle slots "
                                  f"for {key}={scenario!r} ({exc})") from None  # fmt: skip
-        top = max(envs.CURRICULUM[lv][0] for lv in self.levels)
+        top = max(self.level_count(lv) for lv in self.levels)
         if top > slots:
             raise ValueError(
                 f"recovery.ddpg.max_obstacles={slots}: too few obstacle slots for levels="
                 f"{list(self.levels)} (up to {top} obstacles); raise it with disc.max_obstacles"
             )
+
+    def level_count(self, level: int) -> int:
+        """The obstacle count of training curriculum level `level`."""
+        return self.level_obstacles[level] if self.level_obstacles else envs.CURRICULUM[level][0]
+
+    def level_params(self, level: int) -> envs.EnvParams:
+        """The training env's params at curriculum level `level` (envs.curriculum_params,
+        its obstacle count from `level_obstacles` where set)."""
+        params = envs.curriculum_params(self.train_env().params, level)
+        if not self.level_obstacles:
+            return params
+        return params.replace(n_obstacles=jnp.asarray(self.level_count(level), jnp.int32))
 
     def pursuit_env(self) -> envs.PursuitEnv:
         return envs.make("pursuit", evader=self.pursuit_evader, max_obstacles=0)

@@ -20,6 +20,7 @@ from msmar_jax.core.networks import ENCODER_KINDS, MLP, ObsTorso
 
 LOSSES = ("mse", "bce")
 TARGETS = ("window", "td")
+LR_DECAYS = ("constant", "cosine")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +42,7 @@ class DiscriminatorConfig:
     batch_size: int = 256
     fit_steps: int = 4000
     lr: float = 1e-3  # traced (DiscHyper)
+    lr_decay: str = "constant"  # or "cosine": lr x (1 + cos(pi t / fit_steps)) / 2 at step t
     max_obstacles: int = 16
     target: str = "window"  # "window": n heads on window maxima; "td": one V by n-step TD
     gamma_s: float = 0.9  # td: discount of the safety backup (traced)
@@ -59,6 +61,7 @@ class DiscriminatorConfig:
         checks.in_range(self, "lr", 0.0, checks.LR, lo_open=True)
         checks.one_of(self, "loss", LOSSES)
         checks.one_of(self, "target", TARGETS)
+        checks.one_of(self, "lr_decay", LR_DECAYS)
         checks.in_range(self, "gamma_s", 0.0, 1.0, hi_open=True)
         checks.in_range(self, "td_tau", 0.0, 1.0, lo_open=True)
         if self.target == "td" and self.loss != "mse":
@@ -148,6 +151,15 @@ def risk(cfg: DiscriminatorConfig, d_params, obs: jax.Array, g: jax.Array) -> ja
 
 def init_discriminator(key: jax.Array, cfg: DiscriminatorConfig, obs_size: int):
     return cfg.model().init(key, jnp.zeros((1, obs_size), jnp.float32))
+
+
+def step_lrs(cfg: DiscriminatorConfig, lr, steps: int):
+    """The learning rate of each of `steps` Adam steps [steps]: `lr` throughout, or under
+    lr_decay = "cosine" lr x (1 + cos(pi t / fit_steps)) / 2 at step t
+    (optax.cosine_decay_schedule: from lr at the first step towards 0 at fit_steps)."""
+    if cfg.lr_decay == "constant":
+        return jnp.broadcast_to(lr, (steps,))
+    return lr * optax.cosine_decay_schedule(1.0, cfg.fit_steps)(jnp.arange(steps))
 
 
 def adam_step(lr, params, opt_state, grads):

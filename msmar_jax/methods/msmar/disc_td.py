@@ -13,7 +13,13 @@ import optax
 from flax import struct
 
 from msmar_jax.core import targets
-from msmar_jax.methods.msmar.disc_model import DiscHyper, DiscriminatorConfig, Rollout, adam_step
+from msmar_jax.methods.msmar.disc_model import (
+    DiscHyper,
+    DiscriminatorConfig,
+    Rollout,
+    adam_step,
+    step_lrs,
+)
 
 
 def _env_major(a, trailing: int = 0):
@@ -39,27 +45,29 @@ def _td_loss(model, rows: _TDRows, w0, valid, idx, params):
     return jnp.sum(w * (pred - w0[idx]) ** 2) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def _td_sgd(cfg: DiscriminatorConfig, rows: _TDRows, w0, valid, lr, carry, k):
+def _td_sgd(cfg: DiscriminatorConfig, rows: _TDRows, w0, valid, carry, xs):
     params, opt_state = carry
+    k, lr = xs
     idx = jax.random.randint(k, (cfg.batch_size,), 0, rows.obs.shape[0])
     loss = functools.partial(_td_loss, cfg.model(), rows, w0, valid, idx)
     value, grads = jax.value_and_grad(loss)(params)
     return adam_step(lr, params, opt_state, grads), value
 
 
-def _td_refresh(cfg: DiscriminatorConfig, rows: _TDRows, hyper: DiscHyper, carry, k):
-    """Targets W_0 of all rows from the target network, td_refresh Adam steps on them,
-    then the target network's Polyak step."""
+def _td_refresh(cfg: DiscriminatorConfig, rows: _TDRows, hyper: DiscHyper, carry, xs):
+    """Targets W_0 of all rows from the target network, td_refresh Adam steps on them
+    (learning rates `lrs` [td_refresh]), then the target network's Polyak step."""
     params, target, opt_state = carry
+    k, lrs = xs
     v_next = cfg.model().apply(target, rows.next_obs)[:, 0].reshape(rows.g.shape)
     w0, valid = targets.td_safety_target(
         rows.g, rows.g_next, v_next, rows.terminated, rows.truncated,
         gamma_s=hyper.gamma_s, n=cfg.n_heads,
     )  # fmt: skip
     w0, valid = w0.reshape(-1), valid.reshape(-1).astype(jnp.float32)
-    sgd = functools.partial(_td_sgd, cfg, rows, w0, valid, hyper.lr)
+    sgd = functools.partial(_td_sgd, cfg, rows, w0, valid)
     (params, opt_state), losses = jax.lax.scan(
-        sgd, (params, opt_state), jax.random.split(k, cfg.td_refresh)
+        sgd, (params, opt_state), (jax.random.split(k, cfg.td_refresh), lrs)
     )
     target = optax.incremental_update(params, target, hyper.td_tau)
     return (params, target, opt_state), losses
@@ -82,5 +90,7 @@ def fit_td(key: jax.Array, cfg: DiscriminatorConfig, roll: Rollout, d_params, hy
     n_refresh = max(1, cfg.fit_steps // cfg.td_refresh)
     body = functools.partial(_td_refresh, cfg, rows, hyper)
     init = (d_params, d_params, optax.scale_by_adam().init(d_params))
-    (d_params, _, _), losses = jax.lax.scan(body, init, jax.random.split(key, n_refresh))
+    lrs = step_lrs(cfg, hyper.lr, n_refresh * cfg.td_refresh).reshape(n_refresh, -1)
+    xs = (jax.random.split(key, n_refresh), lrs)
+    (d_params, _, _), losses = jax.lax.scan(body, init, xs)
     return d_params, losses.reshape(-1)

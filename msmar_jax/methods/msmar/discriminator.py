@@ -38,6 +38,7 @@ from msmar_jax.methods.msmar.disc_model import (  # noqa: F401  (the model's nam
     init_discriminator,
     predict,
     risk,
+    step_lrs,
 )
 from msmar_jax.methods.msmar.disc_scores import calibration, trade_off
 from msmar_jax.methods.msmar.disc_td import fit_td
@@ -76,8 +77,9 @@ def make_dataset(rollout: Rollout, n: int) -> Dataset:
     return Dataset(obs=obs.reshape(m, -1), y=y.reshape(m, n), valid=valid.reshape(m, n))
 
 
-def _fit_step(cfg: DiscriminatorConfig, data: Dataset, lr, carry, k):
+def _fit_step(cfg: DiscriminatorConfig, data: Dataset, carry, xs):
     params, opt_state = carry
+    k, lr = xs
     idx = jax.random.randint(k, (cfg.batch_size,), 0, data.obs.shape[0])
     batch = jax.tree.map(lambda a: a[idx], data)
     grads, metrics = jax.grad(discriminator_loss, has_aux=True)(
@@ -87,11 +89,13 @@ def _fit_step(cfg: DiscriminatorConfig, data: Dataset, lr, carry, k):
 
 
 def fit(key: jax.Array, cfg: DiscriminatorConfig, data: Dataset, d_params, lr):
-    """`fit_steps` Adam steps (learning rate `lr`, traced) on minibatches drawn uniformly
-    from the dataset. Returns (params, per-step losses [fit_steps])."""
-    body = functools.partial(_fit_step, cfg, data, lr)
+    """`fit_steps` Adam steps (learning rate `lr`, traced, under `cfg.lr_decay`) on
+    minibatches drawn uniformly from the dataset. Returns (params, per-step losses
+    [fit_steps])."""
+    body = functools.partial(_fit_step, cfg, data)
     init = (d_params, optax.scale_by_adam().init(d_params))
-    (d_params, _), losses = jax.lax.scan(body, init, jax.random.split(key, cfg.fit_steps))
+    xs = (jax.random.split(key, cfg.fit_steps), step_lrs(cfg, lr, cfg.fit_steps))
+    (d_params, _), losses = jax.lax.scan(body, init, xs)
     return d_params, losses
 
 
@@ -182,7 +186,8 @@ class DiscriminatorStage:
 
     name: str = "disc"
     stream: int = STREAMS["disc"]
-    keys: tuple[str, ...] = ("train_scenario", "levels", "disc", "eval_evader", "train_evader")
+    keys: tuple[str, ...] = ("train_scenario", "levels", "level_obstacles", "disc", "eval_evader",
+                             "train_evader")  # fmt: skip
     ignores: tuple[str, ...] = ()
     reads: tuple[str, ...] = ("pursuit",)
     summary_key: str | None = "discriminator"
@@ -211,8 +216,7 @@ class DiscriminatorStage:
         return functools.partial(train, cfg)
 
     def env_params(self, cfg, level):
-        env = cfg.train_env()
-        return envs.stack_params([envs.curriculum_params(env.params, lv) for lv in cfg.levels])
+        return envs.stack_params([cfg.level_params(lv) for lv in cfg.levels])
 
     def env_steps(self, cfg) -> int:
         return 0

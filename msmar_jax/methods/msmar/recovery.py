@@ -17,7 +17,6 @@ import jax.numpy as jnp
 from brax.envs.base import State as EnvState
 from flax import struct
 
-import envs
 from envs import reference
 from msmar_jax.core import checks, ddpg, rollout, traced
 from msmar_jax.methods.base import STREAMS, Block
@@ -155,8 +154,8 @@ def learner_hyper(hyper: dict):
 
 def obstacle_slots(cfg) -> int:
     """The obstacle slots a stage-3 observation can fill: the most obstacles active at any
-    of its curriculum levels (envs.CURRICULUM; the slots beyond stay empty)."""
-    most = max(envs.CURRICULUM[level][0] for level in cfg.levels)
+    of its curriculum levels (`level_count`; the slots beyond stay empty)."""
+    most = max(cfg.level_count(level) for level in cfg.levels)
     return min(cfg.recovery.ddpg.max_obstacles, most)
 
 
@@ -210,7 +209,7 @@ class RecoveryStage(rollout.DDPGStage):
 
     def init(self, cfg, key, hyper) -> rollout.Runner:
         env = cfg.train_env()
-        first = envs.curriculum_params(env.params, cfg.levels[0])
+        first = cfg.level_params(cfg.levels[0])
         return rollout.init_runner(key, env, cfg.recovery.ddpg, first,
                                    functools.partial(_init_transition, cfg),
                                    replay_codec(cfg))  # fmt: skip
@@ -225,7 +224,7 @@ class RecoveryStage(rollout.DDPGStage):
         return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
 
     def env_params(self, cfg, level):
-        return envs.curriculum_params(cfg.train_env().params, level)
+        return cfg.level_params(level)
 
     def ddpg_config(self, cfg) -> ddpg.DDPGConfig:
         return cfg.recovery.ddpg
