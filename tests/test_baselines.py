@@ -172,30 +172,35 @@ def test_the_anchor_clones_the_frozen_pursuit_actor_on_the_sampled_states(name):
 def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # the oracle: the reproduction's committed stage results, stored before the key existed
     store = CONFIG.parents[1] / "results" / "reproduce_full" / "results"
+    spec = "level_obstacles=[]"  # the former default's curriculum (12 obstacles at level 3)
     for name in ("negative_reward", "primal_dual"):
         # recovery.danger_weight (MSMAR's reward, default 1 since those trainings) and how
         # the discriminator is fitted (disc.fit_steps, 48,000 since) are not read by a
         # baseline: its identity leaves them out (the stage's `ignores`); the size of the
-        # discriminator's rollouts is its budget, so it is in
-        for sets, found in (((), 8), (("recovery.danger_weight=0",), 8),
-                            (("disc.fit_steps=4000", "disc.lr=3e-4"), 8),
+        # discriminator's rollouts is its budget, so it is in; level_obstacles (default
+        # [2, 4, 8, 16] since) is its training curriculum: the default's and the former
+        # default's trainings are both stored
+        for sets, found in (((), 8), ((spec,), 8), (("recovery.danger_weight=0",), 8),
+                            ((spec, "disc.fit_steps=4000", "disc.lr=3e-4"), 8),
+                            (("level_obstacles=[2, 4, 8, 8]",), 0),
                             (("disc.rollout_envs=128",), 0),
                             (("baseline.critic_warmup_chunks=10",), 0)):  # fmt: skip
             cfg = _cfg(f"method={name}", *sets)
             ids = [sweep_store.identity(methods.get(name), cfg, s, 1) for s in range(8)]
             assert sum((store / name / f"{i}.msgpack").is_file() for i in ids) == found
     assert "baseline.critic_warmup_chunks" not in sweep_store.flat(_cfg())
-    # MSMAR's stage 3 on the former discriminator (4,000 fit steps): recovery.danger_weight
-    # at 0 is the former default's training (stored before the key existed), at 1 the
-    # danger_weight sweep's; on today's (48,000) the store holds the default's only
+    # MSMAR's stage 3 on the former discriminator (4,000 fit steps, the spec's curriculum):
+    # recovery.danger_weight at 0 is the former default's training (stored before the key
+    # existed), at 1 the danger_weight sweep's; on 48,000 the store holds the former
+    # default's (danger weight 1) and today's (16 obstacles at the last level) only
     swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
     for sets, here, there in ((("recovery.danger_weight=0",), 8, 0), ((), 8, 8),
                               (("recovery.danger_weight=4",), 0, 8)):  # fmt: skip
-        cfg = _cfg("disc.fit_steps=4000", *sets)
+        cfg = _cfg(spec, "disc.fit_steps=4000", *sets)
         ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
         assert sum((swept / f"{i}.msgpack").is_file() for i in ids) == there
-    for sets, here in (((), 8), (("recovery.danger_weight=0",), 0)):
+    for sets, here in (((), 8), ((spec,), 8), ((spec, "recovery.danger_weight=0"), 0)):
         ids = [sweep_store.identity(methods.get("msmar"), _cfg(*sets), s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
 

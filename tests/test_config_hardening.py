@@ -443,7 +443,7 @@ def test_msmar_train_process_refuses_with_exit_2_and_one_line(tmp_path):
     "slots, levels, needle",
     [
         (6, [0, 1], "for train_scenario='mixed' (n_obstacles=8 must be an integer in [0, 6]"),
-        (10, [0, 3], "for levels=[0, 3] (up to 12 obstacles)"),
+        (10, [0, 3], "for levels=[0, 3] (up to 16 obstacles)"),
     ],
 )
 def test_too_few_obstacle_slots_are_refused_when_the_config_is_read(slots, levels, needle):
@@ -455,7 +455,7 @@ def test_too_few_obstacle_slots_are_refused_when_the_config_is_read(slots, level
     with pytest.raises(config.ConfigError, match="recovery.ddpg.max_obstacles=") as err:
         config.load(TOML, None, sets)
     assert needle in str(err.value) and "\n" not in str(err.value)
-    config.load(TOML, None, [s.replace(f"={slots}", "=12") for s in sets])  # enough: fine
+    config.load(TOML, None, [s.replace(f"={slots}", "=16") for s in sets])  # enough: fine
 
 
 def test_shared_stages_are_bounded_by_the_donor_methods_stages():

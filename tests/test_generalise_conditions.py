@@ -78,26 +78,32 @@ def test_overrides_land_after_the_level():
 
 def test_level_obstacles_train_a_level_as_crowded_as_a_condition():
     """`level_obstacles` sets each training level's obstacle count (the oracle: the params
-    a generalisation condition builds for the same count); stage 1 is shared, stages 2-3
-    are new trainings, and the default's identities leave the key out."""
+    a generalisation condition builds for the same count); the default's last level holds
+    16, the spec's ([]) envs.CURRICULUM's 12; stage 1 is shared, stages 2-3 are new
+    trainings, and the spec's identities leave the key out (the trainings stored before
+    it existed)."""
     from msmar_jax import methods
     from msmar_jax.methods.msmar import recovery
     from msmar_jax.runs import sweep_store
 
-    crowded = config.load("experiments/configs/msmar.toml", "quick",
-                          ["level_obstacles=[2, 4, 8, 16]"])  # fmt: skip
-    got = crowded.level_params(3)
-    env = crowded.train_env()
+    spec = config.load("experiments/configs/msmar.toml", "quick", ["level_obstacles=[]"])
+    assert CFG.level_obstacles == (2, 4, 8, 16)
+    got = CFG.level_params(3)
+    env = CFG.train_env()
     want = envs.override_params(env.config, envs.curriculum_params(env.params, 3), n_obstacles=16)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(a, b)
         assert a.dtype == b.dtype
-    assert int(CFG.level_params(3).n_obstacles) == envs.CURRICULUM[3][0] == 12
-    assert recovery.obstacle_slots(crowded) == 16 > recovery.obstacle_slots(CFG) == 12
+    assert int(spec.level_params(3).n_obstacles) == envs.CURRICULUM[3][0] == 12
+    assert recovery.obstacle_slots(CFG) == 16 > recovery.obstacle_slots(spec) == 12
     msmar = methods.get("msmar")
-    ids = [[sweep_store.identity(msmar, c, 0, i) for i in range(3)] for c in (crowded, CFG)]
+    ids = [[sweep_store.identity(msmar, c, 0, i) for i in range(3)] for c in (CFG, spec)]
     assert ids[0][0] == ids[1][0] and ids[0][1] != ids[1][1] and ids[0][2] != ids[1][2]
-    assert "level_obstacles" not in sweep_store.flat(CFG)
+    assert "level_obstacles" not in sweep_store.flat(spec)
+    assert sweep_store.flat(CFG)["level_obstacles"] == (2, 4, 8, 16)
+    # msmar_spec pins the spec's curriculum (its overlay): the former default's trainings
+    spec_method = config.load("experiments/configs/msmar.toml", "quick", ["method=msmar_spec"])
+    assert spec_method.level_obstacles == ()
     bad = {"[2, 4, 8]": "level_obstacles must be empty or hold 4 counts",
            "[2, 4, 8, 17]": "too few obstacle slots"}  # fmt: skip
     for value, needle in bad.items():

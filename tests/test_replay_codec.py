@@ -217,11 +217,12 @@ def test_a_replay_that_lost_an_item_stops_the_chunk_report():
 
 # --------------------------------------------------------------- the recovery stage
 
-# one level with 12 of 16 slots fillable, episodes of at most 5 steps, a replay that
-# wraps within the test, about half the steps switched
+# one level with 12 of 16 slots fillable (the spec's level 3), episodes of at most 5
+# steps, a replay that wraps within the test, about half the steps switched
 SETS = [
-    "chunk_steps=6", "levels=[3]", 'recovery_demo="random"', "recovery.ddpg.envs_per_seed=4",
-    "recovery.ddpg.batch_size=8", "recovery.ddpg.buffer_capacity=24", "disc.rollout_steps=10",
+    "chunk_steps=6", "levels=[3]", "level_obstacles=[]", 'recovery_demo="random"',
+    "recovery.ddpg.envs_per_seed=4", "recovery.ddpg.batch_size=8",
+    "recovery.ddpg.buffer_capacity=24", "disc.rollout_steps=10",
 ]  # fmt: skip
 CFG = config.resolve(tomllib.loads(TINY), "tiny", None, SETS)
 
@@ -229,8 +230,11 @@ CFG = config.resolve(tomllib.loads(TINY), "tiny", None, SETS)
 def test_obstacle_slots_are_the_most_any_level_fills():
     assert recovery.obstacle_slots(CFG) == 12
     default = MsmarConfig()
-    assert recovery.obstacle_slots(default) == 12 and default.levels == (0, 1, 2, 3)
+    assert recovery.obstacle_slots(default) == 16 and default.levels == (0, 1, 2, 3)
+    spec = dataclasses.replace(default, level_obstacles=())
+    assert recovery.obstacle_slots(spec) == 12
     assert recovery.obstacle_slots(dataclasses.replace(default, levels=(0, 1))) == 4
+    assert recovery.obstacle_slots(dataclasses.replace(default, levels=(0, 2))) == 8
     sets = ["recovery.ddpg.max_obstacles=8", "disc.max_obstacles=8"]
     small = config.resolve(tomllib.loads(TINY), "tiny", None, [*sets, "levels=[1, 2]"])
     assert recovery.obstacle_slots(small) == 8

@@ -78,9 +78,9 @@ class MsmarConfig:
     train_evader: str = "eval"
     levels: tuple[int, ...] = (0, 1, 2, 3)
     # the obstacle count of each curriculum level of stages 2-3 and the baselines' training
-    # (empty: envs.CURRICULUM's 2, 4, 8, 12, the spec; e.g. [2, 4, 8, 16] trains the last
-    # level at the slot limit, a departure)
-    level_obstacles: tuple[int, ...] = ()
+    # (empty: envs.CURRICULUM's 2, 4, 8, 12, the spec; the default [2, 4, 8, 16] trains the
+    # last level at the slot limit, a departure: docs/method.md 3.3)
+    level_obstacles: tuple[int, ...] = (2, 4, 8, 16)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(
         n_heads=15, fit_steps=48000
     )

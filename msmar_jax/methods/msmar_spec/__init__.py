@@ -1,10 +1,12 @@
 """MSMAR exactly as docs/method.md 3.4 specifies its recovery stage: no behaviour-cloning
 term (recovery.bc_weight = 0), the spec's uniform random warm-up actions (recovery_demo =
-"random"), no closing term and no danger term, so the effect of the default's departures
-is a row of its own. Stages 1 and 2 are MSMAR's and shared with it (same keys, same
-stages, so also the stage-1 departures every method shares: the lead-pursuit warm-up and
+"random"), no closing term and no danger term, on the spec's curriculum (level_obstacles =
+[]: envs.CURRICULUM's 2, 4, 8, 12 obstacles), so the effect of the default's departures is
+a row of its own. Stage 1 is MSMAR's and shared with it (same keys, same stage, so also
+the stage-1 departures every method shares: the lead-pursuit warm-up and
 `pursuit_bc_weight`; the spec's stage 1 is `--set pursuit_demo="random" --set
-pursuit_bc_weight=0`); only stage 3 trains again.
+pursuit_bc_weight=0`); stage 2 is MSMAR's discriminator on the spec's curriculum (shared
+with any MSMAR run given `level_obstacles=[]`); only stage 3 trains again.
 
 The method's `overlay` sets those values over the config file and its profile
 (the file's `bc_weight = 0.4` is the default method's); `--set` still wins, and then the
@@ -19,7 +21,7 @@ from msmar_jax.methods.msmar import METHOD as MSMAR
 
 NAME = "msmar_spec"
 OVERLAY = {"recovery": {"bc_weight": 0.0, "closing_weight": 0.0, "danger_weight": 0.0},
-           "recovery_demo": "random"}  # fmt: skip
+           "recovery_demo": "random", "level_obstacles": []}  # fmt: skip
 
 
 def entries(cfg) -> tuple[Entry, ...]:
