@@ -51,8 +51,11 @@ def test_stage_one_and_two_are_shared_across_methods_and_stage_three_is_not():
                  for i in range(len(methods.get(n).stages))] for n, c in cfgs.items()}  # fmt: skip
     firsts = {v[0] for v in ident.values()}
     assert len(firsts) == 1  # every method's stage 1: one training per seed
-    assert ident["msmar"][1] == ident["msmar_spec"][1]  # MSMAR's discriminator shared
-    assert ident["msmar"][2] != ident["msmar_spec"][2]  # the recovery stage is not
+    # msmar_spec pins the spec's curriculum: MSMAR's discriminator on it is shared
+    spec_disc = sweep_store.identity(methods.get("msmar"), _cfg("level_obstacles=[]"), 0, 1)
+    assert ident["msmar_spec"][1] == spec_disc
+    assert ident["msmar"][1] != ident["msmar_spec"][1]  # the default's 16 obstacles: another
+    assert ident["msmar"][2] != ident["msmar_spec"][2]  # the recovery stage is not shared
     assert ident["negative_reward"][1] != ident["primal_dual"][1]
     assert sweep_store.identity(methods.get("msmar"), cfgs["msmar"], 1, 0) != ident["msmar"][0]
     # a single-step discriminator is another stage-2 training, stage 1 still shared

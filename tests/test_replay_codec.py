@@ -313,6 +313,9 @@ def test_recovery_estimate_counts_the_packed_items():
     assert sum(np.asarray(x).nbytes for x in jax.tree.leaves(real)) == replay.tree_bytes(
         spec.abstract_runner(stage, CFG, CFG.seeds)
     )
-    # the default config: 886 bytes an item (1,488 before: two 182-float observations)
+    # the default config: 1,113 bytes an item (16 slots filled at level 3); the spec's
+    # curriculum (12 of 16) 886 (1,488 before the codec: two 182-float observations)
     one = spec.abstract_runner(stage, MsmarConfig(), 1)
-    assert replay.item_bytes(one.buffer) == 886
+    assert replay.item_bytes(one.buffer) == 1113
+    spec_curriculum = MsmarConfig(level_obstacles=())
+    assert replay.item_bytes(spec.abstract_runner(stage, spec_curriculum, 1).buffer) == 886
