@@ -40,7 +40,7 @@ def test_msmar_spec_pins_the_spec_recovery_stage_over_the_file():
     assert base.recovery.bc_weight == 0.4 and base.recovery_demo == "shield"
     spec = _cfg("method=msmar_spec")
     assert spec.recovery.bc_weight == 0.0 and spec.recovery_demo == "random"
-    assert spec.recovery.closing_weight == 0.0
+    assert spec.recovery.closing_weight == 0.0 and spec.recovery.capture_bonus == 0.0
     # --set still wins over the method's overlay
     assert _cfg("method=msmar_spec", "recovery.bc_weight=0.3").recovery.bc_weight == 0.3
 

@@ -164,29 +164,33 @@ def test_run_episodes_reach_avoid_matches_success_without_danger():
     assert np.all(ep.recovery_steps <= ep.steps)
 
 
-@pytest.mark.parametrize("cost,danger", [("g", 0.0), ("g_clamped", 0.0), ("g", 2.0)])
-def test_recovery_reward_by_hand(cost, danger):
-    """-C(s') + crash penalty + closing_weight (R - R') / 1000 m - danger_weight [g(s') > 0],
-    on hand-set metrics."""
+@pytest.mark.parametrize("cost,danger,capture",
+                         [("g", 0.0, 0.0), ("g_clamped", 0.0, 0.0), ("g", 2.0, 20.0)])
+def test_recovery_reward_by_hand(cost, danger, capture):
+    """-C(s') + crash penalty + closing_weight (R - R') / 1000 m - danger_weight [g(s') > 0]
+    + capture_bonus [capture], on hand-set metrics."""
     from msmar_jax.methods.msmar import recovery
 
     env = envs.make("spheres_paper", evader="flee")
     s = env.reset(jax.random.PRNGKey(0))
     metrics = {k: jnp.float32(0.0) for k in s.metrics}
     s = s.replace(metrics={**metrics, "range": jnp.float32(5000.0)})
-    rows = [(-0.4, 0.0, 4700.0), (0.3, 0.0, 5200.0), (1.0, 1.0, 4000.0), (0.0, 0.0, 5000.0)]
+    rows = [(-0.4, 0.0, 0.0, 4700.0), (0.3, 0.0, 0.0, 5200.0), (1.0, 1.0, 0.0, 4000.0),
+            (0.0, 0.0, 0.0, 5000.0), (-0.2, 0.0, 1.0, 290.0)]  # fmt: skip
     cfg = recovery.RecoveryConfig(cost=cost, crash_penalty=-50.0, closing_weight=0.5,
-                                  danger_weight=danger)  # fmt: skip
+                                  danger_weight=danger, capture_bonus=capture)  # fmt: skip
     hyper = recovery.RecoveryHyper(ddpg.Hyper.make(), jnp.float32(-50.0), jnp.float32(0.5),
-                                   jnp.float32(0.0), jnp.float32(danger))  # fmt: skip
-    for g, crash, r_next in rows:
+                                   jnp.float32(0.0), jnp.float32(danger),
+                                   jnp.float32(capture))  # fmt: skip
+    for g, crash, success, r_next in rows:
         nxt = s.replace(
             metrics={**metrics, "g": jnp.float32(g), "crash": jnp.float32(crash),
-                     "range": jnp.float32(r_next)},
+                     "success": jnp.float32(success), "range": jnp.float32(r_next)},
         )  # fmt: skip
         t = recovery.recovery_transition(cfg, hyper, s, jnp.zeros(3), nxt)
         c = max(g, 0.0) if cost == "g_clamped" else g
-        want = -c - 50.0 * crash + 0.5 * (5000.0 - r_next) / 1000.0 - danger * (g > 0.0)
+        want = (-c - 50.0 * crash + 0.5 * (5000.0 - r_next) / 1000.0 - danger * (g > 0.0)
+                + capture * success)
         np.testing.assert_allclose(float(t.reward), want, rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(np.asarray(t.obs), np.asarray(s.obs))
 

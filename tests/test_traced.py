@@ -22,7 +22,7 @@ from msmar_jax.runs import config, sweep_store
 
 # the tiny config with every optional traced term on, so that its weight is checked too
 ON = ("pursuit_bc_weight=0.4", "recovery.bc_weight=0.4", "recovery.closing_weight=0.5",
-      "recovery.danger_weight=0.5")  # fmt: skip
+      "recovery.danger_weight=0.5", "recovery.capture_bonus=20")  # fmt: skip
 
 
 def _cfg(method: str, sets=()):

@@ -187,12 +187,13 @@ class FromPursuitStage(rollout.DDPGStage):
     hyper_class: type  # the stage's traced values (`core.traced` fields; a `.ddpg` Hyper)
     keys: tuple[str, ...]
     # the recovery table sets its budget only (the envs); of the reward terms it does not
-    # read, the one added after baselines were stored is left out (the older ones stay in
+    # read, the ones added after baselines were stored are left out (the older ones stay in
     # the identity, so the committed trainings keep theirs). Of the disc table only the
     # rollouts' size (the budget) and the obstacle slots are read: a change to how the
     # discriminator is fitted does not retrain a baseline (`DISC_FIT`; the committed
     # trainings were renamed to this rule by experiments/migrate_store_ids.py --rule disc)
-    ignores: tuple[str, ...] = ("recovery.danger_weight", *(f"disc.{k}" for k in DISC_FIT))
+    ignores: tuple[str, ...] = ("recovery.danger_weight", "recovery.capture_bonus",
+                                 *(f"disc.{k}" for k in DISC_FIT))
     reads: tuple[str, ...] = ("pursuit",)
     summary_key: str | None = None
     progress: tuple[str, ...] = ("success", "crash", "danger")

@@ -44,6 +44,12 @@ class RecoveryConfig:
     # Departure from docs/method.md 3.4 when > 0: reward -= danger_weight [g(s') > 0], a step
     # cost for ending inside the failure set (-g alone changes by little across its edge).
     danger_weight: float = 0.0
+    # Departure from docs/method.md 3.4 when > 0: reward += capture_bonus [capture at s'].
+    # Capture ends the episode, so under -C(s') (about +1 per safe step) it cuts off the
+    # critic's value of staying safe, up to 1 / (1 - gamma) = 20 at gamma 0.95: the spec's
+    # recovery reward is worth less on capture than on flying on. A bonus near that value
+    # makes capture at least as good as staying safe.
+    capture_bonus: float = 0.0
 
     def __post_init__(self):
         checks.one_of(self, "cost", COSTS)
@@ -51,6 +57,7 @@ class RecoveryConfig:
         checks.in_range(self, "closing_weight", 0.0, 1e3)
         checks.in_range(self, "bc_weight", 0.0, 1e3)
         checks.in_range(self, "danger_weight", 0.0, 1e3)
+        checks.in_range(self, "capture_bonus", 0.0, 1e3)
 
     @property
     def uses_bc(self) -> bool:
@@ -62,11 +69,17 @@ class RecoveryConfig:
         """The static branch: the danger step cost is in the reward."""
         return self.danger_weight > 0.0
 
+    @property
+    def uses_capture(self) -> bool:
+        """The static branch: the capture bonus is in the reward."""
+        return self.capture_bonus > 0.0
+
 
 @struct.dataclass
 class RecoveryHyper:
     """The recovery stage's traced values: its DDPG learner's, the reward's crash
-    penalty, closing weight and danger weight, and the behaviour-cloning weight."""
+    penalty, closing weight, danger weight and capture bonus, and the behaviour-cloning
+    weight."""
 
     ddpg: ddpg.Hyper = traced.field("recovery_hyper")
     crash_penalty: jax.Array = traced.field("recovery.crash_penalty")
@@ -74,6 +87,8 @@ class RecoveryHyper:
     bc_weight: jax.Array = traced.field("recovery.bc_weight", gate="recovery.uses_bc")
     danger_weight: jax.Array = traced.field("recovery.danger_weight",
                                             gate="recovery.uses_danger")  # fmt: skip
+    capture_bonus: jax.Array = traced.field("recovery.capture_bonus",
+                                            gate="recovery.uses_capture")  # fmt: skip
 
     @staticmethod
     def of(cfg) -> RecoveryHyper:
@@ -85,7 +100,7 @@ def recovery_transition(
     demo_action=None,
 ) -> ddpg.Transition:  # fmt: skip
     """The transition state -> stepped with the recovery reward -C(s') + crash penalty (+
-    the closing term, - the danger term where it is on); `demo_action`: the
+    the closing term, - the danger term, + the capture bonus where on); `demo_action`: the
     demonstrator's action at state (bc only)."""
     cost = stepped.metrics["g"]
     if cfg.cost == "g_clamped":
@@ -95,6 +110,8 @@ def recovery_transition(
     reward = reward + hyper.closing_weight * closed
     if cfg.uses_danger:  # static: off, the reward's ops (and bits) are the spec's
         reward = reward - hyper.danger_weight * (stepped.metrics["g"] > 0.0)
+    if cfg.uses_capture:  # static, likewise
+        reward = reward + hyper.capture_bonus * stepped.metrics["success"]
     return ddpg.Transition(
         obs=state.obs, action=action, reward=reward, next_obs=stepped.obs,
         terminated=stepped.info["terminated"],
