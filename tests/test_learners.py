@@ -164,8 +164,9 @@ def test_run_episodes_reach_avoid_matches_success_without_danger():
     assert np.all(ep.recovery_steps <= ep.steps)
 
 
-@pytest.mark.parametrize("cost,danger,capture",
-                         [("g", 0.0, 0.0), ("g_clamped", 0.0, 0.0), ("g", 2.0, 20.0)])
+@pytest.mark.parametrize(
+    "cost,danger,capture", [("g", 0.0, 0.0), ("g_clamped", 0.0, 0.0), ("g", 2.0, 20.0)]
+)
 def test_recovery_reward_by_hand(cost, danger, capture):
     """-C(s') + crash penalty + closing_weight (R - R') / 1000 m - danger_weight [g(s') > 0]
     + capture_bonus [capture], on hand-set metrics."""
@@ -189,8 +190,13 @@ def test_recovery_reward_by_hand(cost, danger, capture):
         )  # fmt: skip
         t = recovery.recovery_transition(cfg, hyper, s, jnp.zeros(3), nxt)
         c = max(g, 0.0) if cost == "g_clamped" else g
-        want = (-c - 50.0 * crash + 0.5 * (5000.0 - r_next) / 1000.0 - danger * (g > 0.0)
-                + capture * success)
+        want = (
+            -c
+            - 50.0 * crash
+            + 0.5 * (5000.0 - r_next) / 1000.0
+            - danger * (g > 0.0)
+            + capture * success
+        )
         np.testing.assert_allclose(float(t.reward), want, rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(np.asarray(t.obs), np.asarray(s.obs))
 

@@ -192,8 +192,11 @@ class FromPursuitStage(rollout.DDPGStage):
     # rollouts' size (the budget) and the obstacle slots are read: a change to how the
     # discriminator is fitted does not retrain a baseline (`DISC_FIT`; the committed
     # trainings were renamed to this rule by experiments/migrate_store_ids.py --rule disc)
-    ignores: tuple[str, ...] = ("recovery.danger_weight", "recovery.capture_bonus",
-                                 *(f"disc.{k}" for k in DISC_FIT))
+    ignores: tuple[str, ...] = (
+        "recovery.danger_weight",
+        "recovery.capture_bonus",
+        *(f"disc.{k}" for k in DISC_FIT),
+    )
     reads: tuple[str, ...] = ("pursuit",)
     summary_key: str | None = None
     progress: tuple[str, ...] = ("success", "crash", "danger")
