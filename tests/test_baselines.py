@@ -41,6 +41,7 @@ def test_msmar_spec_pins_the_spec_recovery_stage_over_the_file():
     spec = _cfg("method=msmar_spec")
     assert spec.recovery.bc_weight == 0.0 and spec.recovery_demo == "random"
     assert spec.recovery.closing_weight == 0.0 and spec.recovery.capture_bonus == 0.0
+    assert base.disc.encoder == "attention" and spec.disc.encoder is None
     # --set still wins over the method's overlay
     assert _cfg("method=msmar_spec", "recovery.bc_weight=0.3").recovery.bc_weight == 0.3
 
@@ -52,7 +53,11 @@ def test_stage_one_and_two_are_shared_across_methods_and_stage_three_is_not():
     firsts = {v[0] for v in ident.values()}
     assert len(firsts) == 1  # every method's stage 1: one training per seed
     # msmar_spec pins the spec's curriculum: MSMAR's discriminator on it is shared
-    spec_disc = sweep_store.identity(methods.get("msmar"), _cfg("level_obstacles=[]"), 0, 1)
+    # and the spec's flat-MLP discriminator (MSMAR's default encodes the slots with attention)
+    spec_disc = sweep_store.identity(
+        methods.get("msmar"), _cfg("level_obstacles=[]", "disc.encoder=none"), 0, 1
+    )
+    assert spec_disc != sweep_store.identity(methods.get("msmar"), _cfg("level_obstacles=[]"), 0, 1)
     assert ident["msmar_spec"][1] == spec_disc
     assert ident["msmar"][1] != ident["msmar_spec"][1]  # the default's 16 obstacles: another
     assert ident["msmar"][2] != ident["msmar_spec"][2]  # the recovery stage is not shared
@@ -196,14 +201,17 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # recovery.danger_weight at 0 is the former default's training (stored before the key
     # existed), at 1 the danger_weight sweep's; on 48,000 the store holds the former
     # default's (danger weight 1) and today's (16 obstacles at the last level) only
+    # (all on the flat-MLP discriminator, disc.encoder = none, the default before the
+    # attention encoder)
+    mlp = "disc.encoder=none"
     swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
     for sets, here, there in ((("recovery.danger_weight=0",), 8, 0), ((), 8, 8),
                               (("recovery.danger_weight=4",), 0, 8)):  # fmt: skip
-        cfg = _cfg(spec, "disc.fit_steps=4000", *sets)
+        cfg = _cfg(spec, mlp, "disc.fit_steps=4000", *sets)
         ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
         assert sum((swept / f"{i}.msgpack").is_file() for i in ids) == there
-    for sets, here in (((), 8), ((spec,), 8), ((spec, "recovery.danger_weight=0"), 0)):
+    for sets, here in (((mlp,), 8), ((spec, mlp), 8), ((spec, mlp, "recovery.danger_weight=0"), 0)):
         ids = [sweep_store.identity(methods.get("msmar"), _cfg(*sets), s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
 

@@ -64,6 +64,7 @@ rollout_envs = 4
 rollout_steps = 40
 batch_size = 32
 fit_steps = 20
+encoder = "none"  # the recorded fixtures' discriminator (the attention one: test_discriminator*)
 
 [recovery]
 bc_weight = 0.0  # the cloned shield's compile time; bc is tested in test_learners

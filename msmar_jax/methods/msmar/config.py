@@ -81,8 +81,10 @@ class MsmarConfig:
     # (empty: envs.CURRICULUM's 2, 4, 8, 12, the spec; the default [2, 4, 8, 16] trains the
     # last level at the slot limit, a departure: docs/method.md 3.3)
     level_obstacles: tuple[int, ...] = (2, 4, 8, 16)
+    # the attention encoder over the obstacle slots (a departure: the spec's D is an MLP
+    # over the flat observation, disc.encoder = none; docs/method.md 3.3)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(
-        n_heads=15, fit_steps=48000
+        n_heads=15, fit_steps=48000, encoder="attention"
     )
     recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(
         crash_penalty=-50.0, bc_weight=0.4, danger_weight=1.0

@@ -5,8 +5,10 @@ term (recovery.bc_weight = 0), the spec's uniform random warm-up actions (recove
 a row of its own. Stage 1 is MSMAR's and shared with it (same keys, same stage, so also
 the stage-1 departures every method shares: the lead-pursuit warm-up and
 `pursuit_bc_weight`; the spec's stage 1 is `--set pursuit_demo="random" --set
-pursuit_bc_weight=0`); stage 2 is MSMAR's discriminator on the spec's curriculum (shared
-with any MSMAR run given `level_obstacles=[]`); only stage 3 trains again.
+pursuit_bc_weight=0`); stage 2 is the spec's discriminator, an MLP over the flat
+observation (`disc.encoder = "none"`; MSMAR's default encodes the obstacle slots with
+attention, a departure), on the spec's curriculum (shared with any MSMAR run given
+`level_obstacles=[]` and `disc.encoder=none`).
 
 The method's `overlay` sets those values over the config file and its profile
 (the file's `bc_weight = 0.4` is the default method's); `--set` still wins, and then the
@@ -22,7 +24,8 @@ from msmar_jax.methods.msmar import METHOD as MSMAR
 NAME = "msmar_spec"
 OVERLAY = {"recovery": {"bc_weight": 0.0, "closing_weight": 0.0, "danger_weight": 0.0,
                          "capture_bonus": 0.0},
-           "recovery_demo": "random", "level_obstacles": []}  # fmt: skip
+           "recovery_demo": "random", "level_obstacles": [],
+           "disc": {"encoder": "none"}}  # fmt: skip
 
 
 def entries(cfg) -> tuple[Entry, ...]:
