@@ -202,7 +202,7 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # existed), at 1 the danger_weight sweep's; on 48,000 the store holds the former
     # default's (danger weight 1) and today's (16 obstacles at the last level) only
     # (all on the flat-MLP discriminator, disc.encoder = none, the default before the
-    # attention encoder)
+    # attention encoder); today's default (the attention discriminator) is stored too
     mlp = "disc.encoder=none"
     swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
     for sets, here, there in ((("recovery.danger_weight=0",), 8, 0), ((), 8, 8),
@@ -211,7 +211,8 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
         ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
         assert sum((swept / f"{i}.msgpack").is_file() for i in ids) == there
-    for sets, here in (((mlp,), 8), ((spec, mlp), 8), ((spec, mlp, "recovery.danger_weight=0"), 0)):
+    for sets, here in (((), 8), ((mlp,), 8), ((spec, mlp), 8),
+                       ((spec, mlp, "recovery.danger_weight=0"), 0)):  # fmt: skip
         ids = [sweep_store.identity(methods.get("msmar"), _cfg(*sets), s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
 
