@@ -91,3 +91,14 @@ def test_train_evader_sets_the_training_env_only():
     assert same[0] == same[3] and same[1] != same[4] and same[2] != same[5]
     with pytest.raises(config.ConfigError, match="train_evader='mixed' must be one of"):
         config.load(DEFAULT_CONFIG, "quick", ["train_evader=mixed"])
+    # recovery_evader: stage 3's env alone; stages 1-2 stay shared with the default
+    rec = config.load(DEFAULT_CONFIG, "quick", ["recovery_evader=mix"])
+    assert rec.recovery_env().config.evader == "mix" and rec.train_env().config.evader == "flee"
+    assert default.recovery_env().config.evader == "flee"
+    ids = [sweep_store.identity(msmar, rec, 0, i) for i in range(3)]
+    assert ids[:2] == same[3:5] and ids[2] != same[5]
+    # at its neutral value the key is left out of stored identities
+    neutral = config.load(DEFAULT_CONFIG, "quick", ["recovery_evader=train"])
+    assert sweep_store.identity(msmar, neutral, 0, 2) == same[5]
+    with pytest.raises(config.ConfigError, match="recovery_evader='eval' must be one of"):
+        config.load(DEFAULT_CONFIG, "quick", ["recovery_evader=eval"])

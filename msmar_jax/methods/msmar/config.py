@@ -76,6 +76,9 @@ class MsmarConfig:
     # the evader of stages 2 and 3 (and the baselines' training): "eval" (eval_evader, the
     # spec), any of envs.EVADERS, or "mix" (each episode one of envs.EVADER_MIX; a departure)
     train_evader: str = "eval"
+    # stage 3's evader alone: "train" (train_evader's, the spec), any of envs.EVADERS, or
+    # "mix" (the discriminator keeps train_evader's; a departure; docs/method.md 3.3)
+    recovery_evader: str = "train"
     levels: tuple[int, ...] = (0, 1, 2, 3)
     # the obstacle count of each curriculum level of stages 2-3 and the baselines' training
     # (empty: envs.CURRICULUM's 2, 4, 8, 12, the spec; the default [2, 4, 8, 16] trains the
@@ -118,6 +121,7 @@ class MsmarConfig:
         checks.one_of(self, "pursuit_evader", envs.EVADERS)
         checks.one_of(self, "eval_evader", envs.EVADERS)
         checks.one_of(self, "train_evader", ("eval", *envs.EVADERS, "mix"))
+        checks.one_of(self, "recovery_evader", ("train", *envs.EVADERS, "mix"))
         checks.one_of(self, "eval_scenario", envs.SCENARIOS)
         checks.one_of(self, "train_scenario", tuple(s for s in envs.SCENARIOS if s != "pursuit"))
         if len(self.eval_pursuit_evaders) > checks.LISTS:
@@ -187,6 +191,13 @@ class MsmarConfig:
     def train_env(self) -> envs.PursuitEnv:
         evader = self.eval_evader if self.train_evader == "eval" else self.train_evader
         return envs.make(self.train_scenario, evader=evader,
+                         max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
+
+    def recovery_env(self) -> envs.PursuitEnv:
+        """Stage 3's training env: `train_env` with `recovery_evader` where that is set."""
+        if self.recovery_evader == "train":
+            return self.train_env()
+        return envs.make(self.train_scenario, evader=self.recovery_evader,
                          max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
 
     def eval_env(self, scenario: str | None = None, evader: str | None = None):

@@ -199,7 +199,7 @@ class RecoveryStage(rollout.DDPGStage):
     stream: int = STREAMS["recovery"]
     keys: tuple[str, ...] = (
         "recovery", "recovery_hyper", "switch", "recovery_warmup_chunks", "recovery_demo",
-        "demo_horizon", "recovery_chunks_per_level",
+        "demo_horizon", "recovery_chunks_per_level", "recovery_evader",
     )  # fmt: skip
     ignores: tuple[str, ...] = ()
     reads: tuple[str, ...] = ("pursuit", "disc")
@@ -225,7 +225,7 @@ class RecoveryStage(rollout.DDPGStage):
         return RecoveryHyper.of(cfg)
 
     def init(self, cfg, key, hyper) -> rollout.Runner:
-        env = cfg.train_env()
+        env = cfg.recovery_env()
         first = cfg.level_params(cfg.levels[0])
         return rollout.init_runner(key, env, cfg.recovery.ddpg, first,
                                    functools.partial(_init_transition, cfg),
@@ -235,7 +235,7 @@ class RecoveryStage(rollout.DDPGStage):
         shield = reference.shield_policy(cfg.demo_horizon)
         demo = shield if cfg.recovery_demo == "shield" else None
         options = Options(cfg, demo, shield if cfg.recovery.uses_bc else None)
-        spec = rollout.Step(cfg.train_env(), cfg.recovery.ddpg, learn, act, make_transition,
+        spec = rollout.Step(cfg.recovery_env(), cfg.recovery.ddpg, learn, act, make_transition,
                             learner_hyper, options, averaged=("danger",),
                             observe=observe)  # fmt: skip
         return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
