@@ -473,3 +473,37 @@ def test_shared_stages_are_bounded_by_the_donor_methods_stages():
     assert plan.shared_stages(msmar, ["disc.lr"], msmar) == 1
     assert plan.shared_stages(msmar, ["pursuit_bc_weight"], msmar) == 0
     assert plan.shared_stages(only, [], msmar) == 0
+
+
+def test_slot_context_and_slot_fraction_identities_and_bad_values():
+    """disc.slot_context = "ego": stage 1 shared, stages 2-3 new trainings; at its neutral
+    value ("none") the key is left out of stored identities; a bad value or "ego" over
+    the flat observation is one line naming the key."""
+    from msmar_jax import methods
+    from msmar_jax.runs import sweep_store
+
+    msmar = methods.get("msmar")
+    ids = {v: [sweep_store.identity(msmar, config.load(TOML, "quick", [f"disc.slot_context={v}"]),
+                                    0, i) for i in range(3)]
+           for v in ("none", "ego")}  # fmt: skip
+    default = [sweep_store.identity(msmar, config.load(TOML, "quick"), 0, i) for i in range(3)]
+    assert ids["none"] == default
+    assert ids["ego"][0] == default[0] and ids["ego"][1] != default[1]
+    assert ids["ego"][2] != default[2]
+    for sets, needle in [(["disc.slot_context=slots"], "slot_context='slots' must be one of"),
+                         (["disc.encoder=none", "disc.slot_context=ego"],
+                          "slot_context must be 'none' without an obstacle encoder")]:  # fmt: skip
+        with pytest.raises(config.ConfigError, match=needle) as err:
+            config.load(TOML, "quick", sets)
+        assert "\n" not in str(err.value)
+    # slot_fraction (the attention slot MLP on the valid slots only): the stage that
+    # reads it is a new training from there on; 0 (every slot) is left out of identities
+    for key, first_new in [("disc.slot_fraction", 1), ("recovery.ddpg.slot_fraction", 2)]:
+        for value, new in [(0.0, 3), (0.4, first_new)]:
+            cfg = config.load(TOML, "quick", [f"{key}={value}"])
+            got = [sweep_store.identity(msmar, cfg, 0, i) for i in range(3)]
+            same = [a == b for a, b in zip(got, default, strict=True)]
+            assert same == [i < new for i in range(3)]
+        with pytest.raises(config.ConfigError, match="slot_fraction=1.5") as err:
+            config.load(TOML, "quick", [f"{key}=1.5"])
+        assert "\n" not in str(err.value)

@@ -14,6 +14,7 @@ from msmar_jax.core.networks import (
     AttentionEncoder,
     LSTMEncoder,
     MLPEncoder,
+    ObsTorso,
     RNNEncoder,
     make_encoder,
 )
@@ -108,6 +109,61 @@ def test_attention_matches_numpy_oracle():
     assert z.shape == (3, OUT)
     want = np.stack([np_attention(params, obs[b].astype(np.float64), mask[b]) for b in range(3)])
     np.testing.assert_allclose(z, want, rtol=1e-5, atol=1e-6)  # float32 vs float64
+
+
+def test_slot_context_reads_each_valid_slot_with_the_ego_block():
+    # ObsTorso(slot_context=True) = [ego, attention over the rows [slot_i, ego] of the
+    # valid slots]: the NumPy oracle on the hand-built rows; padded slots (junk written
+    # into them) change nothing.
+    from envs.observation import EGO_SIZE, OBSTACLE_FEATURES, observation_size
+
+    n = 4
+    torso = ObsTorso(n, "attention", encoder_hidden=HIDDEN, encoder_out=OUT, slot_context=True)
+    rng = np.random.default_rng(7)
+    obs = rng.normal(size=(2, observation_size(n))).astype(np.float32)
+    mask = np.array([[1, 0, 1, 0], [1, 1, 1, 1]], np.float32)
+    obs[:, EGO_SIZE + n * OBSTACLE_FEATURES :] = mask
+    params = jax.tree.map(
+        lambda x: jnp.asarray(0.5 * rng.standard_normal(x.shape), x.dtype),
+        jax.eval_shape(torso.init, KEY, jnp.zeros_like(obs)),
+    )
+    enc = {"params": params["params"]["AttentionEncoder_0"]}
+    assert enc["params"]["slot_mlp"]["hidden_0"]["kernel"].shape[0] == OBSTACLE_FEATURES + EGO_SIZE
+    out = np.asarray(jax.jit(torso.apply)(params, obs))
+    for b in range(2):
+        ego = obs[b, :EGO_SIZE].astype(np.float64)
+        slots = obs[b, EGO_SIZE : EGO_SIZE + n * OBSTACLE_FEATURES].reshape(n, -1)
+        rows = np.concatenate([slots, np.broadcast_to(ego, (n, EGO_SIZE))], axis=1)
+        want = np.concatenate([ego, np_attention(enc, rows, mask[b].astype(bool))])
+        np.testing.assert_allclose(out[b], want, rtol=1e-5, atol=1e-5)
+    junk = obs.copy()
+    junk[0, EGO_SIZE + OBSTACLE_FEATURES : EGO_SIZE + 2 * OBSTACLE_FEATURES] = 1e6  # slot 1 padded
+    np.testing.assert_array_equal(np.asarray(jax.jit(torso.apply)(params, junk)), out)
+
+
+def test_slot_fraction_runs_the_slot_mlp_on_the_valid_slots_only():
+    # slot_fraction: the same z and gradients as every slot (float32 rounding apart: the
+    # weight gradients sum over other rows); a call with more valid slots than the
+    # gathered rows, or with fewer rows than COMPACT_MIN_ROWS, is every slot's, bitwise.
+    from msmar_jax.core.networks import COMPACT_MIN_ROWS
+
+    b = COMPACT_MIN_ROWS // N + 1
+    obs = _obstacles(21, (b, N, F))
+    mask = np.arange(N)[None] < np.random.default_rng(22).integers(0, 3, size=(b, 1))
+    full, compact = AttentionEncoder(HIDDEN, OUT), AttentionEncoder(HIDDEN, OUT, slot_fraction=0.4)
+    params = _params(full)
+    assert 0.1 < mask.mean() < 0.4  # a real compaction: ceil(0.4 x rows) gathered rows
+    np.testing.assert_allclose(_apply(compact, params, obs, mask), _apply(full, params, obs, mask),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    want = np.stack([np_attention(params, obs[i].astype(np.float64), mask[i]) for i in range(b)])
+    np.testing.assert_allclose(_apply(compact, params, obs, mask), want, rtol=1e-5, atol=1e-5)
+    for a, c in zip(jax.tree.leaves(_grads(full, params, obs, mask)),
+                    jax.tree.leaves(_grads(compact, params, obs, mask)), strict=True):  # fmt: skip
+        np.testing.assert_allclose(c, a, rtol=1e-5, atol=1e-5)
+    crowded = np.ones_like(mask)  # every slot valid: more than 0.4 of the rows
+    _assert_tree_equal(_grads(compact, params, obs, crowded), _grads(full, params, obs, crowded))
+    small = obs[: COMPACT_MIN_ROWS // N - 1], mask[: COMPACT_MIN_ROWS // N - 1]
+    _assert_tree_equal(_grads(compact, params, *small), _grads(full, params, *small))
 
 
 def test_attention_large_logits_are_stable():

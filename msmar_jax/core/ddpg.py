@@ -38,6 +38,7 @@ class DDPGConfig:
     max_grad_norm: float = 1.0
     encoder: str | None = None
     max_obstacles: int = 16
+    slot_fraction: float = 0.0  # > 0: the attention encoder's slot MLP on the valid slots only
 
     def __post_init__(self):
         checks.int_in(self, 1, checks.WIDTH, "actor_hidden", "critic_hidden")
@@ -48,12 +49,14 @@ class DDPGConfig:
         checks.int_in(self, 0, checks.OBSTACLES, "max_obstacles")
         checks.in_range(self, "max_grad_norm", 0.0, 1e6, lo_open=True)
         checks.one_of(self, "encoder", (None, FLAT, *ENCODER_KINDS))
+        checks.in_range(self, "slot_fraction", 0.0, 1.0)
 
     def actor(self, action_size: int = 3) -> Actor:
-        return Actor(self.actor_hidden, action_size, self.max_obstacles, self.encoder)
+        return Actor(self.actor_hidden, action_size, self.max_obstacles, self.encoder,
+                     self.slot_fraction)  # fmt: skip
 
     def critic(self) -> Critic:
-        return Critic(self.critic_hidden, self.max_obstacles, self.encoder)
+        return Critic(self.critic_hidden, self.max_obstacles, self.encoder, self.slot_fraction)
 
 
 @dataclasses.dataclass(frozen=True)

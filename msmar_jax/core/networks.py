@@ -68,20 +68,54 @@ class SlotEncoder(nn.Module):
     activation: Activation = nn.relu
 
 
+COMPACT_MIN_ROWS = 1024  # slot rows of a call below which `slot_fraction` is not applied
+
+
+def _valid_rows(x, mask, k: int):
+    """The first k valid slot rows of the whole call, gathered: rows [k, F] (zeros past
+    the valid ones) and their flat indices [k] (B*N past the valid ones)."""
+    flat_m = mask.reshape(-1)
+    idx = jnp.nonzero(flat_m, size=k, fill_value=flat_m.shape[0])[0]
+    rows = x.reshape(-1, x.shape[-1]).at[idx].get(mode="fill", fill_value=0.0)
+    return rows, idx
+
+
 class AttentionEncoder(SlotEncoder):
     """Masked attention pooling (paper eqs. 13-15): [..., N, F] -> z = sum_i alpha_i h_i [..., out].
 
     h_i = MLP(x_i) [out] shared over slots; e_i = q . h_i with a learnable query
     q [out]; alpha = softmax of e over valid slots only (max over valid slots
     subtracted; alpha = 0 exactly on padding). All slots masked gives z = 0.
+
+    `slot_fraction` > 0 (a call of at least `COMPACT_MIN_ROWS` slot rows): the slot MLP
+    runs only on the call's valid slots, gathered into ceil(fraction x rows) rows, and
+    its outputs are scattered back (h = 0 on padding, where alpha = 0 anyway); a call
+    with more valid slots than that runs every slot (`lax.cond`). The same z and
+    gradients in exact arithmetic, not bitwise: the weight gradients sum over other rows.
     """
+
+    slot_fraction: float = 0.0
 
     @nn.compact
     def __call__(self, obstacles, mask) -> jax.Array:
         x, mask = _check_and_clean(obstacles, mask)
-        h = MLP((*self.hidden, self.out), self.activation, named_layers=True, name="slot_mlp")(
-            x
-        )  # [..., N, out]
+        layers = ((*self.hidden, self.out), self.activation)
+        rows = mask.size
+        if self.slot_fraction > 0.0 and rows >= COMPACT_MIN_ROWS:
+            k = min(rows, int(-(-self.slot_fraction * rows // 1)))
+
+            def compact(mdl, x, mask):
+                valid, idx = _valid_rows(x, mask, k)
+                h = MLP(*layers, named_layers=True, name="slot_mlp")(valid)
+                flat = jnp.zeros((rows, h.shape[-1]), h.dtype).at[idx].set(h, mode="drop")
+                return flat.reshape(mask.shape + (h.shape[-1],))
+
+            def every(mdl, x, mask):
+                return MLP(*layers, named_layers=True, name="slot_mlp")(x)
+
+            h = nn.cond(jnp.sum(mask) <= k, compact, every, self, x, mask)
+        else:
+            h = MLP(*layers, named_layers=True, name="slot_mlp")(x)  # [..., N, out]
         query = self.param("query", nn.initializers.normal(stddev=self.out**-0.5), (self.out,))
         e = h @ query  # [..., N]
         any_valid = mask.any(axis=-1, keepdims=True)
@@ -226,24 +260,32 @@ _ENCODERS: dict[str, type[nn.Module]] = {
 
 
 def make_encoder(
-    kind: str, *, hidden: tuple[int, ...] = (64,), out: int = 64, activation: Activation = nn.relu
-) -> nn.Module:
-    """Obstacle encoder module of `kind` ("attention" | "lstm" | "mlp" | "rnn")."""
+    kind: str, *, hidden: tuple[int, ...] = (64,), out: int = 64, activation: Activation = nn.relu,
+    slot_fraction: float = 0.0,
+) -> nn.Module:  # fmt: skip
+    """Obstacle encoder module of `kind` ("attention" | "lstm" | "mlp" | "rnn");
+    `slot_fraction` > 0: the attention encoder's slot MLP on the valid slots only."""
     if kind not in _ENCODERS:
         raise ValueError(f"unknown encoder kind {kind!r}; allowed: {', '.join(ENCODER_KINDS)}")
-    return _ENCODERS[kind](hidden=tuple(hidden), out=out, activation=activation)
+    extra = {"slot_fraction": slot_fraction} if slot_fraction and kind == "attention" else {}
+    return _ENCODERS[kind](hidden=tuple(hidden), out=out, activation=activation, **extra)
 
 
 class ObsTorso(nn.Module):
     """Features of a flat observation [..., OBS]: ego [..., E], or [ego, z] with an
     obstacle encoder over the max_obstacles slots, or (encoder "flat") the whole flat
     observation, obstacle slots and mask included, for a plain MLP over all of it (the
-    form other libraries' DDPG takes; `msmar bench peers` uses it)."""
+    form other libraries' DDPG takes; `msmar bench peers` uses it). With `slot_context`,
+    the encoder reads each slot's features followed by the ego block [..., N, F + E], so
+    its per-slot MLP can relate an obstacle to the aircraft's own motion (a padded slot
+    stays zero, ego included). `slot_fraction`: the attention encoder's (`AttentionEncoder`)."""
 
     max_obstacles: int
     encoder: str | None = None
     encoder_hidden: Sequence[int] = (64,)
     encoder_out: int = 64
+    slot_context: bool = False
+    slot_fraction: float = 0.0
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
@@ -255,7 +297,11 @@ class ObsTorso(nn.Module):
         n, f = self.max_obstacles, OBSTACLE_FEATURES
         obstacles = obs[..., EGO_SIZE : EGO_SIZE + n * f].reshape(obs.shape[:-1] + (n, f))
         mask = obs[..., EGO_SIZE + n * f : EGO_SIZE + n * f + n]
-        enc = make_encoder(self.encoder, hidden=tuple(self.encoder_hidden), out=self.encoder_out)
+        if self.slot_context:
+            context = jnp.broadcast_to(ego[..., None, :], obstacles.shape[:-1] + (EGO_SIZE,))
+            obstacles = jnp.concatenate([obstacles, context], axis=-1)
+        enc = make_encoder(self.encoder, hidden=tuple(self.encoder_hidden), out=self.encoder_out,
+                           slot_fraction=self.slot_fraction)  # fmt: skip
         return jnp.concatenate([ego, enc(obstacles, mask)], axis=-1)
 
 
@@ -266,10 +312,11 @@ class Actor(nn.Module):
     action_size: int
     max_obstacles: int
     encoder: str | None = None
+    slot_fraction: float = 0.0  # the attention encoder's (`AttentionEncoder`)
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        x = ObsTorso(self.max_obstacles, self.encoder)(obs)
+        x = ObsTorso(self.max_obstacles, self.encoder, slot_fraction=self.slot_fraction)(obs)
         return jnp.tanh(MLP((*self.hidden, self.action_size))(x))
 
 
@@ -279,8 +326,9 @@ class Critic(nn.Module):
     hidden: Sequence[int]
     max_obstacles: int
     encoder: str | None = None
+    slot_fraction: float = 0.0  # the attention encoder's (`AttentionEncoder`)
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        x = ObsTorso(self.max_obstacles, self.encoder)(obs)
+        x = ObsTorso(self.max_obstacles, self.encoder, slot_fraction=self.slot_fraction)(obs)
         return MLP((*self.hidden, 1))(jnp.concatenate([x, action], axis=-1))[..., 0]

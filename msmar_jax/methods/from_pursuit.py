@@ -60,7 +60,8 @@ class BaselineConfig:
 # The discriminator's fields a baseline does not read (it reads rollout_envs and
 # rollout_steps for its budget, max_obstacles through the recovery learner's slots).
 DISC_FIT = ("n_heads", "hidden", "encoder", "loss", "rollout_noise", "batch_size",
-            "fit_steps", "lr", "lr_decay", "target", "gamma_s", "td_tau", "td_refresh")  # fmt: skip
+            "fit_steps", "lr", "lr_decay", "target", "gamma_s", "td_tau", "td_refresh",
+            "slot_context", "slot_fraction")  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)

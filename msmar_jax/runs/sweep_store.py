@@ -24,7 +24,10 @@ from msmar_jax.runs import config, run_io, spec
 NEUTRAL = {"baseline.critic_warmup_chunks": 0, "baseline.anchor_weight": 0.0,
            "recovery.danger_weight": 0.0, "train_evader": "eval",
            "disc.lr_decay": "constant", "level_obstacles": (),
-           "recovery.capture_bonus": 0.0, "recovery_evader": "train"}  # fmt: skip
+           "recovery.capture_bonus": 0.0, "recovery_evader": "train",
+           "disc.slot_context": "none", "disc.slot_fraction": 0.0,
+           "pursuit.slot_fraction": 0.0, "recovery.ddpg.slot_fraction": 0.0,
+           "baseline.ddpg.slot_fraction": 0.0}  # fmt: skip
 
 
 def flat(cfg) -> dict:

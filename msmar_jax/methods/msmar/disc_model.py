@@ -21,6 +21,7 @@ from msmar_jax.core.networks import ENCODER_KINDS, MLP, ObsTorso
 LOSSES = ("mse", "bce")
 TARGETS = ("window", "td")
 LR_DECAYS = ("constant", "cosine")
+SLOT_CONTEXTS = ("none", "ego")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +49,8 @@ class DiscriminatorConfig:
     gamma_s: float = 0.9  # td: discount of the safety backup (traced)
     td_tau: float = 0.5  # td: Polyak rate of the target network, once per refresh (traced)
     td_refresh: int = 50  # td: SGD steps between recomputing targets with the target net
+    slot_context: str = "none"  # "ego": each obstacle slot read with the ego block
+    slot_fraction: float = 0.0  # > 0: the attention slot MLP on the valid slots only
 
     def __post_init__(self):
         checks.int_in(self, 1, checks.HORIZON, "n_heads")
@@ -67,11 +70,17 @@ class DiscriminatorConfig:
         if self.target == "td" and self.loss != "mse":
             raise ValueError("loss must be 'mse' with target='td' (a value regression)")
         checks.one_of(self, "encoder", (None, *ENCODER_KINDS))
+        checks.one_of(self, "slot_context", SLOT_CONTEXTS)
+        checks.in_range(self, "slot_fraction", 0.0, 1.0)
+        if self.slot_context != "none" and self.encoder is None:
+            raise ValueError("slot_context must be 'none' without an obstacle encoder "
+                             "(encoder = 'none' reads the flat observation)")  # fmt: skip
 
     def model(self) -> Discriminator:
         """n heads (window targets), or one safety value V with target "td"."""
         heads = 1 if self.target == "td" else self.n_heads
-        return Discriminator(self.hidden, heads, self.max_obstacles, self.encoder)
+        return Discriminator(self.hidden, heads, self.max_obstacles, self.encoder,
+                             self.slot_context == "ego", self.slot_fraction)  # fmt: skip
 
 
 @struct.dataclass
@@ -96,10 +105,16 @@ class Discriminator(nn.Module):
     n_heads: int
     max_obstacles: int
     encoder: str | None = None
+    slot_context: bool = False  # the encoder reads each slot with the ego block
+    slot_fraction: float = 0.0  # the attention encoder's slot MLP on the valid slots only
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        x = obs if self.encoder is None else ObsTorso(self.max_obstacles, self.encoder)(obs)
+        if self.encoder is None:
+            x = obs
+        else:
+            x = ObsTorso(self.max_obstacles, self.encoder, slot_context=self.slot_context,
+                         slot_fraction=self.slot_fraction)(obs)  # fmt: skip
         return MLP((*self.hidden, self.n_heads))(x)
 
 
