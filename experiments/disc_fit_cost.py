@@ -29,13 +29,9 @@ from msmar_jax.methods.msmar import discriminator as disc
 
 
 def dataset(store: str, config: str):
-    from msmar_jax.runs import reproduce, sweep
+    from msmar_jax.runs import reproduce
 
-    rep = reproduce.Reproduction(config, "full", 1, store, [], progress=False)
-    p = rep.points(["msmar"])[0]
-    s = sweep.Sweep(rep.out, [p], sweep.SweepOptions(seeds=1, progress=False))
-    params = s._params([(p, 0)])
-    cfg = p.cfg
+    cfg, params = reproduce.stored_entry(config, store, "msmar", 1)
     actor = jax.tree.map(lambda a: a[0], params["pursuit"])
     levels = envs.stack_params([cfg.level_params(lv) for lv in cfg.levels])
     collect = functools.partial(disc._collect, cfg.train_env(), cfg.disc, cfg.pursuit.actor(),

@@ -181,18 +181,14 @@ def main():
     ap.add_argument("--noise", type=float, default=None, help="default: disc.rollout_noise")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     a = ap.parse_args()
-    from msmar_jax.runs import reproduce, sweep
+    from msmar_jax.runs import reproduce
 
     seeds = [int(s) for s in a.seeds.split(",")]
-    rep = reproduce.Reproduction(a.config, "full", max(seeds) + 1, a.store, a.set,
-                                 progress=False)  # fmt: skip
-    p = rep.points(["msmar"])[0]
-    s = sweep.Sweep(rep.out, [p], sweep.SweepOptions(seeds=max(seeds) + 1, progress=False))
-    params = s._params([(p, seed) for seed in range(max(seeds) + 1)])
-    noise = p.cfg.disc.rollout_noise if a.noise is None else a.noise
+    cfg, params = reproduce.stored_entry(a.config, a.store, "msmar", max(seeds) + 1, a.set)
+    noise = cfg.disc.rollout_noise if a.noise is None else a.noise
     for seed in seeds:
         key = jax.random.fold_in(jax.random.PRNGKey(20261224), seed)
-        out = one_seed(p.cfg, params, seed, a.states, a.draws, noise, key)
+        out = one_seed(cfg, params, seed, a.states, a.draws, noise, key)
         print(json.dumps({"noise": noise, **out}), flush=True)
 
 

@@ -233,3 +233,13 @@ class Reproduction:
 
         stacked = s._params([(p, seed)])
         return jax.tree.map(lambda a: a[0], stacked)
+
+
+def stored_entry(config_path, store, name: str, seeds: int, sets=()):
+    """A table entry's config and trained params of seeds 0..seeds-1 (stacked on a
+    leading run axis, {stage: result}) from a `msmar reproduce --profile full` store,
+    read without training anything (the experiments' scripts use it)."""
+    rep = Reproduction(config_path, "full", seeds, store, sets, progress=False)
+    p = rep.points([name])[0]
+    s = sweep.Sweep(rep.out, [p], sweep.SweepOptions(seeds=seeds, progress=False))
+    return p.cfg, s._params([(p, seed) for seed in range(seeds)])
