@@ -25,6 +25,7 @@ import numpy as np
 
 import envs
 from envs.observation import EGO_SIZE, OBSTACLE_FEATURES
+from msmar_jax.cli import DEFAULT_CONFIG
 from msmar_jax.methods.msmar import discriminator as disc
 
 
@@ -45,7 +46,7 @@ def dataset(store: str, config: str):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--store", default="experiments/results/reproduce_full")
-    ap.add_argument("--config", default="experiments/configs/msmar.toml")
+    ap.add_argument("--config", default=DEFAULT_CONFIG)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--fractions", default="0,0.4,0.25")
     a = ap.parse_args()

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from msmar_jax.cli import DEFAULT_CONFIG
 from msmar_jax.methods.msmar import discriminator as disc
 from msmar_jax.methods.msmar.disc_scores import FALSE_ALARM_BUDGET, trade_off
 
@@ -174,7 +175,7 @@ def one_seed(cfg, params, seed, n_states, draws, noise, key):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--store", default="experiments/results/reproduce_full")
-    ap.add_argument("--config", default="experiments/configs/msmar.toml")
+    ap.add_argument("--config", default=DEFAULT_CONFIG)
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--states", type=int, default=4096, help="start states per level")
     ap.add_argument("--draws", type=int, default=32, help="continuations per state")
