@@ -5,7 +5,9 @@
   lets a 4-seed sweep reuse an 8-seed reproduction's trainings under runs_axis "map";
 - `--rule disc`: the baselines' identities without the discriminator's fitting fields
   (`methods.from_pursuit.DISC_FIT`, which a baseline does not read), since the change that
-  lets a discriminator change keep the trained baselines.
+  lets a discriminator change keep the trained baselines;
+- `--rule slot`: the baselines' identities without `recovery.ddpg.slot_fraction` (the
+  recovery learner's, which a baseline does not read), since the change that ignores it.
 
     python experiments/migrate_store_ids.py OUT --rule seeds|disc [--config C] [--profile P]
                                             [--seeds N] [--set K=V ...] [--dry-run]
@@ -39,17 +41,28 @@ def disc_identity(method, cfg, seed: int, upto: int) -> str:
     """The identity before the disc change: a baseline's stage ignoring only what it
     ignored then (the discriminator's fitting fields in its identity)."""
     fit = {f"disc.{k}" for k in from_pursuit.DISC_FIT}
+    return _identity_ignoring_less(method, cfg, seed, upto, fit)
+
+
+def slot_identity(method, cfg, seed: int, upto: int) -> str:
+    """The identity before the slot change: a baseline's stage with the recovery
+    learner's slot_fraction in its identity."""
+    return _identity_ignoring_less(method, cfg, seed, upto, {"recovery.ddpg.slot_fraction"})
+
+
+def _identity_ignoring_less(method, cfg, seed: int, upto: int, keep: set) -> str:
+    """`sweep_store.identity` with the baselines' stages not ignoring the keys `keep`."""
 
     def before(stage):
         if not isinstance(stage, from_pursuit.FromPursuitStage):
             return stage
-        return dataclasses.replace(stage, ignores=tuple(k for k in stage.ignores if k not in fit))
+        return dataclasses.replace(stage, ignores=tuple(k for k in stage.ignores if k not in keep))
 
     older = dataclasses.replace(method, stages=tuple(before(s) for s in method.stages))
     return sweep_store.identity(older, cfg, seed, upto)
 
 
-RULES = {"seeds": seeds_identity, "disc": disc_identity}
+RULES = {"seeds": seeds_identity, "disc": disc_identity, "slot": slot_identity}
 
 
 def renames(rep: reproduce.Reproduction, old_identity=seeds_identity) -> tuple[dict, dict]:

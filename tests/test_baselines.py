@@ -181,15 +181,24 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # the oracle: the reproduction's committed stage results, stored before the key existed
     store = CONFIG.parents[1] / "results" / "reproduce_full" / "results"
     spec = "level_obstacles=[]"  # the former default's curriculum (12 obstacles at level 3)
+    # slot_fraction (0.4 since stop 45) changes every stage that reads an encoder: at 0
+    # (every slot, its neutral value) the stored trainings from before the key are found
+    every = ("baseline.ddpg.slot_fraction=0",)
     for name in ("negative_reward", "primal_dual"):
+        # the recovery learner's slot_fraction is not read by a baseline (`ignores`)
+        own = _cfg(f"method={name}", "recovery.ddpg.slot_fraction=0")
+        assert sweep_store.identity(methods.get(name), own, 0, 1) == sweep_store.identity(
+            methods.get(name), _cfg(f"method={name}"), 0, 1
+        )
         # recovery.danger_weight (MSMAR's reward, default 1 since those trainings) and how
         # the discriminator is fitted (disc.fit_steps, 48,000 since) are not read by a
         # baseline: its identity leaves them out (the stage's `ignores`); the size of the
         # discriminator's rollouts is its budget, so it is in; level_obstacles (default
         # [2, 4, 8, 16] since) is its training curriculum: the default's and the former
-        # default's trainings are both stored
-        for sets, found in (((), 8), ((spec,), 8), (("recovery.danger_weight=0",), 8),
-                            ((spec, "disc.fit_steps=4000", "disc.lr=3e-4"), 8),
+        # defaults' trainings are all stored
+        for sets, found in (((), 8), (every, 8), ((spec,), 0), ((spec, *every), 8),
+                            (("recovery.danger_weight=0",), 8),
+                            ((spec, *every, "disc.fit_steps=4000", "disc.lr=3e-4"), 8),
                             (("level_obstacles=[2, 4, 8, 8]",), 0),
                             (("disc.rollout_envs=128",), 0),
                             (("baseline.critic_warmup_chunks=10",), 0)):  # fmt: skip
@@ -202,17 +211,20 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # existed), at 1 the danger_weight sweep's; on 48,000 the store holds the former
     # default's (danger weight 1) and today's (16 obstacles at the last level) only
     # (all on the flat-MLP discriminator, disc.encoder = none, the default before the
-    # attention encoder); today's default (the attention discriminator) is stored too
+    # attention encoder); the attention discriminator's every-slot record and today's
+    # default (slot_fraction 0.4) are stored too
     mlp = "disc.encoder=none"
+    every = ("disc.slot_fraction=0", "recovery.ddpg.slot_fraction=0")
     swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
     for sets, here, there in ((("recovery.danger_weight=0",), 8, 0), ((), 8, 8),
                               (("recovery.danger_weight=4",), 0, 8)):  # fmt: skip
-        cfg = _cfg(spec, mlp, "disc.fit_steps=4000", *sets)
+        cfg = _cfg(spec, mlp, "disc.fit_steps=4000", *every, *sets)
         ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
         assert sum((swept / f"{i}.msgpack").is_file() for i in ids) == there
-    for sets, here in (((), 8), ((mlp,), 8), ((spec, mlp), 8),
-                       ((spec, mlp, "recovery.danger_weight=0"), 0)):  # fmt: skip
+    for sets, here in (((), 8), (every, 8), ((mlp, *every), 8), ((spec, mlp, *every), 8),
+                       (("recovery.ddpg.slot_fraction=0",), 0),
+                       ((spec, mlp, *every, "recovery.danger_weight=0"), 0)):  # fmt: skip
         ids = [sweep_store.identity(methods.get("msmar"), _cfg(*sets), s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
 

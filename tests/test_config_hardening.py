@@ -496,10 +496,11 @@ def test_slot_context_and_slot_fraction_identities_and_bad_values():
         with pytest.raises(config.ConfigError, match=needle) as err:
             config.load(TOML, "quick", sets)
         assert "\n" not in str(err.value)
-    # slot_fraction (the attention slot MLP on the valid slots only): the stage that
-    # reads it is a new training from there on; 0 (every slot) is left out of identities
+    # slot_fraction (the attention slot MLP on the valid slots only; 0.4 the default): any
+    # other value is a new training from the stage that reads it on (0, every slot, is
+    # left out of identities: the stored trainings before the key, test_baselines)
     for key, first_new in [("disc.slot_fraction", 1), ("recovery.ddpg.slot_fraction", 2)]:
-        for value, new in [(0.0, 3), (0.4, first_new)]:
+        for value, new in [(0.4, 3), (0.0, first_new), (0.25, first_new)]:
             cfg = config.load(TOML, "quick", [f"{key}={value}"])
             got = [sweep_store.identity(msmar, cfg, 0, i) for i in range(3)]
             same = [a == b for a, b in zip(got, default, strict=True)]

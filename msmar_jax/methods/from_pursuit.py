@@ -39,7 +39,9 @@ class BaselineConfig:
     (attention encoder, 16 envs, one update per env step). Its hidden widths must equal
     the pursuit actor's (the warm start copies its layers)."""
 
-    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
+    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(
+        encoder="attention", updates_per_step=1, slot_fraction=0.4
+    )
     critic_warmup_chunks: int = 0
     # Departure from docs/method.md 3.6 when > 0: the actor loss adds a behaviour-cloning
     # term toward the frozen stage-1 pursuit actor's action at each sampled state (the
@@ -192,10 +194,12 @@ class FromPursuitStage(rollout.DDPGStage):
     # the identity, so the committed trainings keep theirs). Of the disc table only the
     # rollouts' size (the budget) and the obstacle slots are read: a change to how the
     # discriminator is fitted does not retrain a baseline (`DISC_FIT`; the committed
-    # trainings were renamed to this rule by experiments/migrate_store_ids.py --rule disc)
+    # trainings were renamed to this rule by experiments/migrate_store_ids.py --rule disc,
+    # and to recovery.ddpg.slot_fraction's by --rule slot)
     ignores: tuple[str, ...] = (
         "recovery.danger_weight",
         "recovery.capture_bonus",
+        "recovery.ddpg.slot_fraction",  # the baseline's own is baseline.ddpg.slot_fraction
         *(f"disc.{k}" for k in DISC_FIT),
     )
     reads: tuple[str, ...] = ("pursuit",)

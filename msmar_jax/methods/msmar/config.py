@@ -85,9 +85,10 @@ class MsmarConfig:
     # last level at the slot limit, a departure: docs/method.md 3.3)
     level_obstacles: tuple[int, ...] = (2, 4, 8, 16)
     # the attention encoder over the obstacle slots (a departure: the spec's D is an MLP
-    # over the flat observation, disc.encoder = none; docs/method.md 3.3)
+    # over the flat observation, disc.encoder = none; docs/method.md 3.3), its slot MLP on
+    # the valid slots only (speed, docs/performance.md 5.1)
     disc: discriminator.DiscriminatorConfig = discriminator.DiscriminatorConfig(
-        n_heads=15, fit_steps=48000, encoder="attention"
+        n_heads=15, fit_steps=48000, encoder="attention", slot_fraction=0.4
     )
     recovery: recovery.RecoveryConfig = recovery.RecoveryConfig(
         crash_penalty=-50.0, bc_weight=0.4, danger_weight=1.0

@@ -31,7 +31,9 @@ class RecoveryConfig:
     crash penalty, closing weight and bc weight are traced (`RecoveryHyper`). Whether the
     behaviour-cloning term exists at all is static: `uses_bc` (bc_weight > 0)."""
 
-    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(encoder="attention", updates_per_step=1)
+    ddpg: ddpg.DDPGConfig = ddpg.DDPGConfig(
+        encoder="attention", updates_per_step=1, slot_fraction=0.4
+    )
     cost: str = "g"
     crash_penalty: float = -20.0
     # Departure from docs/method.md 3.4 when > 0: reward += closing_weight (R - R') / 1000 m,
