@@ -15,6 +15,7 @@ import time
 
 import pytest
 from test_sweep_cli import (
+    COSTS,
     _done,
     _sweep,
     _table,
@@ -109,7 +110,7 @@ def test_a_second_ctrl_c_stops_at_once(work, finished):
 @pytest.mark.slow  # a whole sweep more; make test-slow
 def test_a_sweep_stopped_by_sigterm_resumes_to_the_same_table(work, swept, tmp_path):  # noqa: F811
     out = tmp_path / "sweep_term"
-    proc = _sweep(work, out, "--quiet")
+    proc = _sweep(work, out, "--quiet", grid=COSTS)  # the grid of `swept`
     deadline = time.time() + 900
     while not list((out / "units").glob("train-disc-*/unit.json")):
         assert proc.poll() is None, proc.communicate()[1][-3000:]
@@ -120,7 +121,7 @@ def test_a_sweep_stopped_by_sigterm_resumes_to_the_same_table(work, swept, tmp_p
     assert proc.returncode == 143, err[-3000:]
     assert "--resume" in _one_line(err, ": interrupted:")
     assert not (out / "sweep.json").exists()
-    _done(_sweep(work, out, "--resume", "--quiet"))
+    _done(_sweep(work, out, "--resume", "--quiet", grid=COSTS))
     r = json.loads((out / "sweep.json").read_text())
     assert [u["stage"] for u in r["units"] if u["kind"] == "train"][0] == "recovery"  # no redo
     assert _table(out) == _table(swept)

@@ -90,7 +90,10 @@ def test_table2_rows_are_every_method_on_the_same_keys(reproduced):
     assert len((out / "table2.csv").read_text().splitlines()) == 1 + len(ENTRIES)
     claims = {c["key"]: c for c in json.loads((out / "claims.json").read_text())["claims"]}
     assert claims["multi_step"]["verdict"] == "not judged"  # Table 1 was not built
-    assert claims["primal_dual_safer_slower"]["verdict"] != "not judged"
+    # Table 2's rates are defined at any budget (a capture time needs a capture: primal-dual's
+    # claim may stay not judged on the tiny budget)
+    for key in ("msmar_safest", "negative_reward_trades"):
+        assert claims[key]["verdict"] != "not judged", claims[key]
 
 
 def test_stages_are_shared_across_methods(reproduced):
@@ -98,7 +101,8 @@ def test_stages_are_shared_across_methods(reproduced):
     record = json.loads((out / reproduce.RECORD).read_text())
     share = record["sharing"]
     assert share["pursuit"] == {"runs": 10, "trainings": 2}  # five methods, one stage 1
-    assert share["disc"] == {"runs": 4, "trainings": 2}  # msmar and msmar_spec: one stage 2
+    # msmar_spec's stage 2 is on the spec's curriculum (level_obstacles = []): its own
+    assert share["disc"] == {"runs": 4, "trainings": 4}
     assert share["recovery"] == {"runs": 4, "trainings": 4}
     assert share["negative_reward"] == share["primal_dual"] == {"runs": 2, "trainings": 2}
     for name in ENTRIES:
@@ -109,7 +113,8 @@ def test_stages_are_shared_across_methods(reproduced):
 def test_an_interrupted_reproduction_does_not_retrain_finished_runs(reproduced):
     _, second = reproduced
     assert "stage pursuit: 2 trainings for 10 runs, 0 units to run" in second
-    assert "stage disc: 2 trainings for 4 runs, 1 units to run" in second
+    assert "stage disc: 4 trainings for 4 runs" in second  # none stored before the kill
+    assert "stage disc: 4 trainings for 4 runs, 0 units to run" not in second
 
 
 def test_the_primal_dual_multiplier_moves_within_its_bounds(reproduced):
