@@ -223,6 +223,43 @@ def test_actor_loss_bc_term_by_hand():
     assert float(off) == float(plain)
 
 
+def test_residual_actor_losses_by_hand():
+    """A residual actor acts clip(base + scale pi, -1, 1): in the critic's target at s' (the
+    base actions at s') and in the actor's loss and bc term at s (those at s)."""
+    state = ddpg.init_ddpg(jax.random.PRNGKey(3), CFG, OBS)
+    b = _probe_batch(jax.random.PRNGKey(4), -1)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(5), 3)
+    base_s, base_next = (jax.random.uniform(k, b.action.shape, minval=-1, maxval=1)
+                         for k in (k1, k2))  # fmt: skip
+    demo = np.asarray(jax.random.uniform(k3, b.action.shape, minval=-1, maxval=1))
+    b = b.replace(demo_action=jnp.asarray(demo))
+    residual = ddpg.Residual(base=None, scale=1.5)
+    actor, critic = CFG.actor(), CFG.critic()
+    kw = dict(actor=actor, critic=critic)
+
+    pi_next = np.asarray(actor.apply(state.target_actor_params, b.next_obs))
+    a_next = np.clip(np.asarray(base_next) + 1.5 * pi_next, -1.0, 1.0)
+    assert np.any(np.abs(a_next) == 1.0) and np.any(np.abs(a_next) < 1.0)  # some clipped
+    q_next = np.asarray(critic.apply(state.target_critic_params, b.next_obs, a_next))
+    q = np.asarray(critic.apply(state.critic_params, b.obs, b.action))
+    want = np.mean((q - (1.0 + 0.9 * q_next)) ** 2)
+    loss, _ = ddpg.critic_loss(state.critic_params, state.target_critic_params,
+                               state.target_actor_params, b, gamma=0.9,
+                               residual=(residual, base_next), **kw)  # fmt: skip
+    np.testing.assert_allclose(float(loss), want, rtol=1e-5)
+
+    pi = np.asarray(actor.apply(state.actor_params, b.obs))
+    a = np.clip(np.asarray(base_s) + 1.5 * pi, -1.0, 1.0)
+    q_pi = np.asarray(critic.apply(state.critic_params, b.obs, a))
+    bc = np.mean((a - demo) ** 2)
+    w = jnp.float32(0.4)
+    loss, m = ddpg.actor_loss(state.actor_params, state.critic_params, b, bc_weight=w,
+                              residual=(residual, base_s), **kw)  # fmt: skip
+    np.testing.assert_allclose(float(m["bc_loss"]), bc, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), -q_pi.mean() + 0.4 * np.abs(q_pi).mean() * bc,
+                               rtol=1e-5)  # fmt: skip
+
+
 def test_bc_actor_imitates_demonstrator_on_probe():
     """A large bc_weight pulls pi(s) to the demonstrator's action, a known function of s,
     against the pull of a frozen random critic (critic_lr 0, so |Q| stays non-zero)."""

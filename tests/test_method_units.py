@@ -16,6 +16,7 @@ from test_train_cli import TINY
 
 import envs
 import msmar_jax
+from envs import reference
 from msmar_jax import methods
 from msmar_jax.core import replay, rollout
 from msmar_jax.methods.msmar import discriminator, switch
@@ -98,9 +99,48 @@ def test_switch_fires_iff_risk_strictly_exceeds_epsilon():
     action, fired = switch.combined(cfg, params, _hyper(eps), obs, jnp.asarray(g))
     np.testing.assert_array_equal(np.asarray(fired), expected)
     np.testing.assert_array_equal(np.asarray(action), np.where(expected[:, None], a_r, a_p))
+
+    # recovery.residual > 0: the recovery actor corrects the pursuit action
+    res = dataclasses.replace(cfg, recovery=dataclasses.replace(cfg.recovery, residual=1.5))
+    want = np.clip(a_p + np.float32(1.5) * a_r, -1.0, 1.0)
+    _, hr, _ = switch.heads(res, params, jnp.float32(eps), obs, jnp.asarray(g))
+    np.testing.assert_allclose(np.asarray(hr), want, rtol=0, atol=1e-7)
+    assert np.any(np.abs(want) == 1.0) and np.any(np.abs(want) < 1.0)
     np.testing.assert_array_equal(
         np.asarray(switch.risk(cfg, params, obs, jnp.asarray(g))), np.maximum(g, d_max)
     )
+
+
+def test_shield_on_the_stored_rows_only_is_bitwise_the_every_env_shield():
+    """Stage 3's demo actions, the shield computed on the switched envs gathered in a
+    tier of rows (`rollout.on_stored_rows`): at every stored row the bits of the shield
+    over all envs, zeros at the others, for switch counts in every tier."""
+    cfg = CFG
+    env, params = cfg.recovery_env(), cfg.level_params(cfg.levels[-1])
+    n = 16
+
+    @jax.jit
+    def states(key):  # 20 random steps away from the start states
+        def body(state, k):
+            action = jax.random.uniform(k, (n, 3), minval=-1)
+            return rollout.env_step(env, state, action, params)[0], None
+
+        start = rollout.env_reset(env, key, n, params)
+        return jax.lax.scan(body, start, jax.random.split(key, 20))[0]
+
+    state = states(jax.random.PRNGKey(0))
+    shield = jax.vmap(functools.partial(reference.shield_policy(cfg.demo_horizon),
+                                        env.config, params))  # fmt: skip
+    every = np.asarray(jax.jit(shield)(state.pipeline_state))
+    assert len(np.unique(every, axis=0)) > 4 and np.any(np.abs(every) < 1)  # rows differ
+    stored = jax.jit(lambda ps, m: rollout.on_stored_rows(shield, ps, m, (4, 8)))
+    rng = np.random.default_rng(0)
+    for count in (0, 1, 4, 5, 8, 9, 16):  # tiers 4 | 8 | every row
+        mask = np.zeros(n, bool)
+        mask[rng.choice(n, count, replace=False)] = True
+        got = np.asarray(stored(state.pipeline_state, jnp.asarray(mask)))
+        np.testing.assert_array_equal(got[mask], every[mask])
+        np.testing.assert_array_equal(got[~mask], 0.0)
 
 
 # ------------------------------------------------------- 2. recovery replay masking

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 
 import chex
 import jax
@@ -152,12 +153,36 @@ def init_ddpg(key: jax.Array, cfg: DDPGConfig, obs_size: int, action_size: int =
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class Residual:
+    """A residual actor: its action is clip(base(obs) + scale pi(obs), -1, 1), where `base`
+    (obs [B, OBS] -> actions [B, 3]) is a frozen policy and pi the learned actor (tanh, so
+    the correction is at most `scale` per component)."""
+
+    base: Callable
+    scale: float
+
+    def action(self, pi: jax.Array, base_action: jax.Array) -> jax.Array:
+        return residual_action(pi, base_action, self.scale)
+
+
+def residual_action(pi: jax.Array, base_action: jax.Array, scale: float) -> jax.Array:
+    """clip(base_action + scale pi, -1, 1): a residual actor's action."""
+    return jnp.clip(base_action + scale * pi, -1.0, 1.0)
+
+
+def _acted(pi: jax.Array, residual: tuple | None) -> jax.Array:
+    """pi itself, or (residual: (Residual, base actions)) the residual actor's action."""
+    return pi if residual is None else residual[0].action(pi, residual[1])
+
+
 def critic_loss(
     critic_params, target_critic_params, target_actor_params, batch: Transition, *,
-    gamma, actor: Actor, critic: Critic,
+    gamma, actor: Actor, critic: Critic, residual: tuple | None = None,
 ) -> tuple[jax.Array, Metrics]:  # fmt: skip
-    """Mean squared TD error against r + gamma (1 - terminated) Q'(s', pi'(s'))."""
-    next_action = actor.apply(target_actor_params, batch.next_obs)
+    """Mean squared TD error against r + gamma (1 - terminated) Q'(s', pi'(s')); with
+    `residual` ((Residual, base actions at s')), pi'(s') is the residual actor's action."""
+    next_action = _acted(actor.apply(target_actor_params, batch.next_obs), residual)
     next_q = critic.apply(target_critic_params, batch.next_obs, next_action)
     target = batch.reward + gamma * (1.0 - batch.terminated) * next_q
     q = critic.apply(critic_params, batch.obs, batch.action)
@@ -167,14 +192,16 @@ def critic_loss(
 
 def actor_loss(
     actor_params, critic_params, batch: Transition, *, actor: Actor, critic: Critic,
-    bc_weight: jax.Array | None = None,
+    bc_weight: jax.Array | None = None, residual: tuple | None = None,
 ) -> tuple[jax.Array, Metrics]:  # fmt: skip
     """-mean Q(s, pi(s)); with demo actions in the batch and a (traced) bc_weight, plus the
     behaviour-cloning term bc_weight |Q| mean (pi(s) - a_demo)^2, |Q| = mean |Q(s, pi(s))|
     held constant (TD3+BC's scale-free weighting, Fujimoto & Gu 2021, bc_weight = 1 /
     alpha). Whether the term exists is static (the batch has demo actions); its weight
-    is traced, so runs with different weights share one compiled update."""
-    pi = actor.apply(actor_params, batch.obs)
+    is traced, so runs with different weights share one compiled update. With `residual`
+    ((Residual, base actions at s)), pi(s) is the residual actor's action, in Q and in the
+    behaviour-cloning term."""
+    pi = _acted(actor.apply(actor_params, batch.obs), residual)
     q = critic.apply(critic_params, batch.obs, pi)
     loss, metrics = with_bc(-jnp.mean(q), q, pi, batch, bc_weight)
     return loss, {"actor_loss": loss, **metrics}
@@ -198,15 +225,20 @@ def apply_gradients(cfg: DDPGConfig, params, opt_state, grads, lr):
 
 def update(
     cfg: DDPGConfig, state: DDPGState, batch: Transition, hyper: Hyper,
-    bc_weight: jax.Array | None = None,
+    bc_weight: jax.Array | None = None, residual: Residual | None = None,
 ) -> tuple[DDPGState, Metrics]:  # fmt: skip
     """One critic step, one actor step (`bc_weight`: see :func:`actor_loss`), then Polyak
-    averaging of both targets."""
+    averaging of both targets; `residual`: the actor is a residual on a frozen policy,
+    queried at the batch's states and next states."""
     chex.assert_shape(batch.reward, (cfg.batch_size,))
     actor, critic = cfg.actor(batch.action.shape[-1]), cfg.critic()
+    at_obs = at_next = None
+    if residual is not None:
+        at_obs = (residual, residual.base(batch.obs))
+        at_next = (residual, residual.base(batch.next_obs))
     c_grads, c_metrics = jax.grad(critic_loss, has_aux=True)(
         state.critic_params, state.target_critic_params, state.target_actor_params, batch,
-        gamma=hyper.gamma, actor=actor, critic=critic,
+        gamma=hyper.gamma, actor=actor, critic=critic, residual=at_next,
     )  # fmt: skip
     critic_params, critic_opt = apply_gradients(
         cfg, state.critic_params, state.critic_opt_state, c_grads, hyper.critic_lr
@@ -218,6 +250,7 @@ def update(
         actor=actor,
         critic=critic,
         bc_weight=bc_weight,
+        residual=at_obs,
     )
     actor_params, actor_opt = apply_gradients(
         cfg, state.actor_params, state.actor_opt_state, a_grads, hyper.actor_lr
@@ -250,15 +283,16 @@ def sample(cfg: DDPGConfig, buf, key, demo=None) -> Transition:
     return batch if demo is None else batch.replace(demo_action=demo(batch.obs))
 
 
-def _sampled_update(cfg: DDPGConfig, buf, hyper: Hyper, bc_weight, demo, learner, key):
-    return update(cfg, learner, sample(cfg, buf, key, demo), hyper, bc_weight)
+def _sampled_update(cfg: DDPGConfig, buf, hyper: Hyper, bc_weight, demo, residual, learner,
+                    key):  # fmt: skip
+    return update(cfg, learner, sample(cfg, buf, key, demo), hyper, bc_weight, residual)
 
 
 def update_many(cfg: DDPGConfig, learner: DDPGState, buf, key, hyper: Hyper, bc_weight=None,
-                demo=None):  # fmt: skip
+                demo=None, residual: Residual | None = None):  # fmt: skip
     """cfg.updates_per_step DDPG updates on fresh samples of the replay `buf` (`demo`: see
-    :func:`sample`); metrics averaged."""
-    one = functools.partial(_sampled_update, cfg, buf, hyper, bc_weight, demo)
+    :func:`sample`; `residual`: see :func:`update`); metrics averaged."""
+    one = functools.partial(_sampled_update, cfg, buf, hyper, bc_weight, demo, residual)
     learner, metrics = jax.lax.scan(one, learner, jax.random.split(key, cfg.updates_per_step))
     return learner, jax.tree.map(jnp.mean, metrics)
 

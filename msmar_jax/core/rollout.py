@@ -165,6 +165,38 @@ class TransitionCodec:
         )  # fmt: skip
 
 
+def on_stored_rows(fn: Callable, xs, store: jax.Array, tiers: tuple[int, ...]):
+    """fn over the rows of `xs` (a pytree with leading axis E) where `store` [E] is true:
+    [E, ...] with fn's rows there and zeros elsewhere. fn runs on the stored rows
+    gathered, in the smallest of `tiers` rows that holds them (every row when more are
+    stored; `lax.switch` over the tiers). Exactly fn over every row at the stored rows
+    where fn's rows do not depend on how many rows share its call (a per-row function;
+    tests/test_method_units.py checks the shield's)."""
+    n = store.shape[0]
+    tiers = tuple(sorted(t for t in set(tiers) if 0 < t < n))
+
+    def every(xs):
+        keep = lambda r: jnp.where(store.reshape((n,) + (1,) * (r.ndim - 1)), r, 0)  # noqa: E731
+        return jax.tree.map(keep, fn(xs))
+
+    if not tiers:
+        return every(xs)
+
+    def gathered(k):
+        def branch(xs):
+            idx = jnp.nonzero(store, size=k, fill_value=n)[0]  # n: past the stored rows
+            rows = fn(jax.tree.map(lambda x: x[jnp.minimum(idx, n - 1)], xs))
+            return jax.tree.map(
+                lambda r: jnp.zeros((n, *r.shape[1:]), r.dtype).at[idx].set(r, mode="drop"),
+                rows)  # fmt: skip
+
+        return branch
+
+    count = jnp.sum(store)
+    which = jnp.sum(count > jnp.asarray(tiers))  # 0 .. len(tiers): the tier, or every row
+    return jax.lax.switch(which, [*(gathered(k) for k in tiers), every], xs)
+
+
 def episode_metrics(stepped: EnvState) -> dict[str, jax.Array]:
     return {
         "episodes": jnp.sum(stepped.done),
@@ -208,7 +240,8 @@ class Step:
 
     act(step, runner, frozen, hyper, env_params, key) -> (action [E, 3], store [E] or None
         (which transitions enter the replay; None: all), extra metrics {name: scalar});
-    make_transition(step, hyper, env_params, state, action, stepped) -> ddpg.Transition;
+    make_transition(step, hyper, env_params, state, action, stepped, store) ->
+        ddpg.Transition (only the rows where `store` is true enter the replay);
     learner_hyper(hyper) -> (ddpg.Hyper, bc_weight or None): what the updates read;
     averaged: names of the stepped env metrics also averaged over the chunk;
     observe(step, state, store, stepped) -> {name: scalar} (or None): metrics of the
@@ -235,7 +268,8 @@ def step(spec: Step, frozen, hyper, env_params, runner: Runner, _):
     key, k_act, k_update = jax.random.split(runner.key, 3)
     action, store, extra = spec.act(spec, runner, frozen, hyper, env_params, k_act)
     env_state, stepped = env_step(spec.env, runner.env_state, action, env_params)
-    item = spec.make_transition(spec, hyper, env_params, runner.env_state, action, stepped)
+    item = spec.make_transition(spec, hyper, env_params, runner.env_state, action, stepped,
+                                store)  # fmt: skip
     buf = replay.add(runner.buffer, item, store)
     learner, metrics = runner.learner, {}
     if spec.learn and spec.update is not None:

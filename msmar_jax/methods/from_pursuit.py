@@ -144,7 +144,7 @@ def act(spec, runner, frozen, hyper, env_params, key):
     return ddpg.explore(key, action, hyper[stage.name].ddpg.noise_std), None, {}
 
 
-def make_transition(spec, hyper, env_params, state, action, stepped):
+def make_transition(spec, hyper, env_params, state, action, stepped, store=None):
     stage, cfg = spec.options
     return stage.objective.transition(cfg, hyper[stage.name], state, action, stepped)
 
@@ -199,6 +199,7 @@ class FromPursuitStage(rollout.DDPGStage):
     ignores: tuple[str, ...] = (
         "recovery.danger_weight",
         "recovery.capture_bonus",
+        "recovery.residual",
         "recovery.ddpg.slot_fraction",  # the baseline's own is baseline.ddpg.slot_fraction
         *(f"disc.{k}" for k in DISC_FIT),
     )

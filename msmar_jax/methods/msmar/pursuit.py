@@ -67,7 +67,7 @@ def demo_actions(spec: rollout.Step, env_params, state):
     )
 
 
-def make_transition(spec, hyper, env_params, state, action, stepped):
+def make_transition(spec, hyper, env_params, state, action, stepped, store=None):
     t = rollout.transition(state.obs, action, stepped)
     return t.replace(demo_action=demo_actions(spec, env_params, state))
 

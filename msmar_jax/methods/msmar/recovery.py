@@ -52,6 +52,11 @@ class RecoveryConfig:
     # recovery reward is worth less on capture than on flying on. A bonus near that value
     # makes capture at least as good as staying safe.
     capture_bonus: float = 0.0
+    # Departure from docs/method.md 3.4 when > 0 (static): the recovery actor corrects the
+    # frozen pursuit policy's action instead of replacing it: a_r = clip(a_p + residual
+    # pi(s), -1, 1), pi the learned actor (tanh), in acting, in the critic's target and in
+    # the actor's loss (`ddpg.Residual`). 0: a_r = pi(s), the spec's.
+    residual: float = 0.0
 
     def __post_init__(self):
         checks.one_of(self, "cost", COSTS)
@@ -60,6 +65,7 @@ class RecoveryConfig:
         checks.in_range(self, "bc_weight", 0.0, 1e3)
         checks.in_range(self, "danger_weight", 0.0, 1e3)
         checks.in_range(self, "capture_bonus", 0.0, 1e3)
+        checks.in_range(self, "residual", 0.0, 2.0)
 
     @property
     def uses_bc(self) -> bool:
@@ -75,6 +81,11 @@ class RecoveryConfig:
     def uses_capture(self) -> bool:
         """The static branch: the capture bonus is in the reward."""
         return self.capture_bonus > 0.0
+
+    @property
+    def uses_residual(self) -> bool:
+        """The static branch: the recovery actor is a residual on the pursuit policy."""
+        return self.residual > 0.0
 
 
 @struct.dataclass
@@ -158,17 +169,44 @@ def observe(spec, state, switched, stepped) -> dict:
             "onset_recovery": jnp.mean(onset & switched)}  # fmt: skip
 
 
-def make_transition(spec, hyper: dict, env_params, state, action, stepped):
-    cfg, bc = spec.options.cfg, spec.options.bc
-    demo = None
-    if cfg.recovery.uses_bc:
-        demo = jax.vmap(functools.partial(bc, spec.env.config, env_params))(state.pipeline_state)
+# Of E envs a step, the shield is computed on E / 4 or E / 2 gathered rows where at most
+# that many switched, else on every env (`rollout.on_stored_rows`; stage 3 switches in
+# 11-44% of its steps).
+DEMO_TIERS = (4, 2)
+
+
+def demo_actions(spec, env_params, state, store):
+    """The shield's action [E, 3] at each switched env's state (the stored transitions);
+    0 at the others, which never enter the replay. Under runs_axis "vmap" the tiers'
+    `lax.switch` would run every branch: there every env's is computed."""
+    cfg = spec.options.cfg
+    shield = jax.vmap(functools.partial(spec.options.bc, spec.env.config, env_params))
+    if cfg.runs_axis == "vmap":
+        return shield(state.pipeline_state)
+    n = store.shape[0]
+    return rollout.on_stored_rows(shield, state.pipeline_state, store,
+                                  tuple(n // d for d in DEMO_TIERS))  # fmt: skip
+
+
+def make_transition(spec, hyper: dict, env_params, state, action, stepped, store):
+    cfg = spec.options.cfg
+    demo = demo_actions(spec, env_params, state, store) if cfg.recovery.uses_bc else None
     return recovery_transition(cfg.recovery, hyper["recovery"], state, action, stepped, demo)
 
 
 def learner_hyper(hyper: dict):
     h = hyper["recovery"]
     return h.ddpg, h.bc_weight
+
+
+def residual_update(spec, learner, buf, key, hyper, state, stepped, frozen):
+    """One env step's updates of a residual recovery actor (`recovery.residual` > 0): the
+    frozen pursuit actor gives the base actions at the sampled states."""
+    cfg = spec.options.cfg
+    ddpg_hyper, bc_weight = learner_hyper(hyper)
+    base = functools.partial(cfg.pursuit.actor().apply, frozen["pursuit"])
+    return ddpg.update_many(spec.ddpg, learner, buf, key, ddpg_hyper, bc_weight,
+                            residual=ddpg.Residual(base, cfg.recovery.residual))  # fmt: skip
 
 
 def obstacle_slots(cfg) -> int:
@@ -237,8 +275,9 @@ class RecoveryStage(rollout.DDPGStage):
         shield = reference.shield_policy(cfg.demo_horizon)
         demo = shield if cfg.recovery_demo == "shield" else None
         options = Options(cfg, demo, shield if cfg.recovery.uses_bc else None)
+        update = residual_update if cfg.recovery.uses_residual else None
         spec = rollout.Step(cfg.recovery_env(), cfg.recovery.ddpg, learn, act, make_transition,
-                            learner_hyper, options, averaged=("danger",),
+                            learner_hyper, options, averaged=("danger",), update=update,
                             observe=observe)  # fmt: skip
         return functools.partial(rollout.chunk, spec, cfg.chunk_steps)
 

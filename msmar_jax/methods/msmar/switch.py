@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from msmar_jax.core import traced
+from msmar_jax.core import ddpg, traced
 from msmar_jax.methods.msmar import discriminator
 
 
@@ -31,9 +31,12 @@ def policy_hyper(cfg) -> dict:
 
 def heads(cfg, params: dict, epsilon, obs, g):
     """(pursuit action, recovery action, switch) for obs [..., OBS] and g [...], with
-    params {pursuit, disc, recovery} of one run."""
+    params {pursuit, disc, recovery} of one run; a residual recovery actor
+    (`recovery.residual` > 0) corrects the pursuit action."""
     a_p = cfg.pursuit.actor().apply(params["pursuit"], obs)
     a_r = cfg.recovery.ddpg.actor().apply(params["recovery"], obs)
+    if cfg.recovery.uses_residual:
+        a_r = ddpg.residual_action(a_r, a_p, cfg.recovery.residual)
     switch = discriminator.risk(cfg.disc, params["disc"], obs, g) > epsilon
     return a_p, a_r, switch
 

@@ -23,7 +23,7 @@ from msmar_jax.methods.msmar import METHOD as MSMAR
 
 NAME = "msmar_spec"
 OVERLAY = {"recovery": {"bc_weight": 0.0, "closing_weight": 0.0, "danger_weight": 0.0,
-                         "capture_bonus": 0.0},
+                         "capture_bonus": 0.0, "residual": 0.0},
            "recovery_demo": "random", "level_obstacles": [],
            "disc": {"encoder": "none"}}  # fmt: skip
 
