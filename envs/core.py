@@ -4,8 +4,11 @@ for a batch."""
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs import evader as evader_lib
@@ -145,11 +148,21 @@ def reset(cfg: EnvConfig, params: EnvParams, key: jax.Array) -> GameState:
     kind = None
     if cfg.evader == "mix":  # its own stream: every other draw is as without the mix
         u = prng.uniform(key, 1, _KIND_STREAM)[0]
-        kind = jnp.minimum((u * len(EVADER_MIX)).astype(jnp.int32), len(EVADER_MIX) - 1)
+        kind = _mix_kind(u, cfg.mix_weights)
     return GameState(
         pursuer=p, evader=e, evader_index=jnp.int32(2), obstacles=obs, t=jnp.int32(0),
         key=k_state, evader_kind=kind,
     )  # fmt: skip
+
+
+def _mix_kind(u: jax.Array, weights: tuple[float, ...]) -> jax.Array:
+    """The kind (an index into EVADER_MIX) of a uniform draw u in [0, 1): u's interval of the
+    weights' normalised cumulative sums (float64 constants rounded to float32 once), or
+    floor(4 u) where no weights are set (uniform, as before the weights existed)."""
+    if not weights:
+        return jnp.minimum((u * len(EVADER_MIX)).astype(jnp.int32), len(EVADER_MIX) - 1)
+    edges = np.cumsum(np.asarray(weights, np.float64))[:-1] / math.fsum(weights)
+    return jnp.sum(u >= jnp.asarray(edges, jnp.float32)).astype(jnp.int32)
 
 
 def _crashed(z, d_obs, params: EnvParams):

@@ -20,9 +20,9 @@ from flax import struct
 
 SCENARIOS = ("pursuit", "spheres_paper", "spheres", "cylinders", "mixed", "dynamic")
 EVADERS = ("flee", "advantage", "straight", "circle", "random")
-# `evader = "mix"`: each episode's evader is one of these, drawn at reset (uniform) and
-# acting exactly as that kind alone; `circle` is left out, so one evader stays unseen by
-# a training that uses the mix (docs/environment.md 2.2)
+# `evader = "mix"`: each episode's evader is one of these, drawn at reset (uniform, or by
+# `EnvConfig.mix_weights`) and acting exactly as that kind alone; `circle` is left out, so
+# one evader stays unseen by a training that uses the mix (docs/environment.md 2.2)
 EVADER_MIX = ("flee", "advantage", "straight", "random")
 PAPER_SPHERES = 5
 # The pursuer's start altitudes [m] (docs/environment.md 2.1, drawn in envs.core): they must lie
@@ -42,6 +42,8 @@ class EnvConfig:
     substeps: int = 4
     evader_every: int = 1
     evader_hold: int = 5
+    # `evader = "mix"` only: the weights of EVADER_MIX's kinds at reset (empty: uniform)
+    mix_weights: tuple[float, ...] = ()
 
     @property
     def has_obstacles(self) -> bool:
@@ -175,6 +177,22 @@ def validate_config(cfg: EnvConfig) -> None:
         value = getattr(cfg, key)
         if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= INT32_MAX:
             raise ValueError(f"{key}={value!r} must be an integer in [{lo}, {INT32_MAX}]")
+    _check_mix_weights(cfg)
+
+
+def _check_mix_weights(cfg: EnvConfig) -> None:
+    w = cfg.mix_weights
+    if not w:
+        return
+    if cfg.evader != "mix":
+        raise ValueError(f"mix_weights={w!r} needs evader='mix' (it is {cfg.evader!r})")
+    ok = len(w) == len(EVADER_MIX) and all(
+        isinstance(x, numbers.Real) and not isinstance(x, bool) and 0.0 <= x < math.inf for x in w
+    )
+    if not ok or sum(w) <= 0.0:
+        kinds = ", ".join(EVADER_MIX)
+        raise ValueError(f"mix_weights={w!r} must be {len(EVADER_MIX)} finite weights >= 0 "
+                         f"(one per kind of {kinds}) with a positive sum")  # fmt: skip
 
 
 def _as_float(value: numbers.Real) -> float:

@@ -68,6 +68,29 @@ def test_the_kinds_are_drawn_uniformly_and_redrawn_at_each_reset():
     assert seen == set(range(len(envs.EVADER_MIX)))
 
 
+def test_weighted_kinds_are_the_numpy_intervals_of_the_same_draw():
+    from envs import prng
+
+    keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+    # the oracle: the reset's own uniform draw, placed in the weights' cumulative intervals
+    u = np.asarray(jax.vmap(lambda k: prng.uniform(k, 1, 4)[0])(keys), np.float64)
+    for w in ((0.7, 0.1, 0.1, 0.1), (0.0, 3.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0)):
+        mix = envs.make("mixed", evader="mix", mix_weights=w)
+        kinds = np.asarray(jax.vmap(mix.reset)(keys).pipeline_state.evader_kind)
+        edges = np.cumsum(w)[:-1] / sum(w)
+        np.testing.assert_array_equal(kinds, np.searchsorted(edges, u, side="right"))
+        assert set(kinds.tolist()) == {k for k in range(4) if w[k] > 0}
+    # equal weights draw exactly the unweighted mix's kinds
+    uniform = np.asarray(_starts(envs.make("mixed", evader="mix", mix_weights=(2.0,) * 4),
+                                 4000).pipeline_state.evader_kind)  # fmt: skip
+    np.testing.assert_array_equal(uniform, _starts(envs.make("mixed", evader="mix"), 4000)
+                                  .pipeline_state.evader_kind)  # fmt: skip
+    with pytest.raises(ValueError, match="mix_weights=.*needs evader='mix'"):
+        envs.make("mixed", evader="flee", mix_weights=(1.0, 1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="mix_weights=.*4 finite weights >= 0"):
+        envs.make("mixed", evader="mix", mix_weights=(1.0, -1.0, 1.0, 1.0))
+
+
 def test_only_the_mix_carries_a_kind_and_circle_stays_unseen():
     flee = envs.make("mixed", evader="flee").reset(jax.random.PRNGKey(0))
     assert flee.pipeline_state.evader_kind is None
@@ -81,24 +104,37 @@ def test_train_evader_sets_the_training_env_only():
     from msmar_jax.cli import DEFAULT_CONFIG
     from msmar_jax.runs import config, sweep_store
 
-    cfg = config.load(DEFAULT_CONFIG, "quick", ["train_evader=mix"])
+    flee = ["recovery_evader=train"]  # the spec's stage-3 evader
+    cfg = config.load(DEFAULT_CONFIG, "quick", ["train_evader=mix", *flee])
     assert cfg.train_env().config.evader == "mix" and cfg.eval_env().config.evader == "flee"
-    default = config.load(DEFAULT_CONFIG, "quick")
-    assert default.train_env().config.evader == default.eval_evader == "flee"
+    spec = config.load(DEFAULT_CONFIG, "quick", flee)
+    assert spec.train_env().config.evader == spec.eval_evader == "flee"
+    assert spec.recovery_env().config.evader == "flee"
     # stages 2 and 3 are new trainings under the mix, stage 1 is shared
     msmar = methods.get("msmar")
-    same = [sweep_store.identity(msmar, c, 0, i) for c in (cfg, default) for i in range(3)]
+    same = [sweep_store.identity(msmar, c, 0, i) for c in (cfg, spec) for i in range(3)]
     assert same[0] == same[3] and same[1] != same[4] and same[2] != same[5]
     with pytest.raises(config.ConfigError, match="train_evader='mixed' must be one of"):
         config.load(DEFAULT_CONFIG, "quick", ["train_evader=mixed"])
-    # recovery_evader: stage 3's env alone; stages 1-2 stay shared with the default
-    rec = config.load(DEFAULT_CONFIG, "quick", ["recovery_evader=mix"])
+    # recovery_evader: stage 3's env alone; stages 1-2 stay shared
+    rec = config.load(DEFAULT_CONFIG, "quick", ["recovery_evader_weights=[]"])  # uniform mix
     assert rec.recovery_env().config.evader == "mix" and rec.train_env().config.evader == "flee"
-    assert default.recovery_env().config.evader == "flee"
+    assert rec.recovery_env().config.mix_weights == ()
     ids = [sweep_store.identity(msmar, rec, 0, i) for i in range(3)]
     assert ids[:2] == same[3:5] and ids[2] != same[5]
-    # at its neutral value the key is left out of stored identities
-    neutral = config.load(DEFAULT_CONFIG, "quick", ["recovery_evader=train"])
-    assert sweep_store.identity(msmar, neutral, 0, 2) == same[5]
+    # at their neutral values ("train", []) the keys are left out of stored identities
+    assert "recovery_evader" not in sweep_store.flat(spec)
+    assert "recovery_evader_weights" not in sweep_store.flat(spec)
     with pytest.raises(config.ConfigError, match="recovery_evader='eval' must be one of"):
         config.load(DEFAULT_CONFIG, "quick", ["recovery_evader=eval"])
+    # the default's flee-heavy weights: stage 3's env and identity alone
+    default = config.load(DEFAULT_CONFIG, "quick")
+    assert default.recovery_env().config.mix_weights == (0.7, 0.1, 0.1, 0.1)
+    wids = [sweep_store.identity(msmar, default, 0, i) for i in range(3)]
+    assert wids[:2] == ids[:2] and wids[2] not in (ids[2], same[5])
+    # without the mix the weights are dropped: `recovery_evader=train` alone is the spec's
+    alone = config.load(DEFAULT_CONFIG, "quick", ["recovery_evader=train"])
+    assert alone.recovery_evader_weights == ()
+    assert sweep_store.identity(msmar, alone, 0, 2) == same[5]
+    with pytest.raises(config.ConfigError, match="recovery_evader_weights=.*4 weights in"):
+        config.load(DEFAULT_CONFIG, "quick", ["recovery_evader_weights=[1]"])

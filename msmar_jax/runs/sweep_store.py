@@ -27,7 +27,8 @@ NEUTRAL = {"baseline.critic_warmup_chunks": 0, "baseline.anchor_weight": 0.0,
            "recovery.capture_bonus": 0.0, "recovery_evader": "train",
            "disc.slot_context": "none", "disc.slot_fraction": 0.0,
            "pursuit.slot_fraction": 0.0, "recovery.ddpg.slot_fraction": 0.0,
-           "baseline.ddpg.slot_fraction": 0.0, "recovery.residual": 0.0}  # fmt: skip
+           "baseline.ddpg.slot_fraction": 0.0, "recovery.residual": 0.0,
+           "recovery_evader_weights": ()}  # fmt: skip
 
 
 def flat(cfg) -> dict:

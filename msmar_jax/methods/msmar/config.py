@@ -78,7 +78,12 @@ class MsmarConfig:
     train_evader: str = "eval"
     # stage 3's evader alone: "train" (train_evader's, the spec), any of envs.EVADERS, or
     # "mix" (the discriminator keeps train_evader's; a departure; docs/method.md 3.3)
-    recovery_evader: str = "train"
+    recovery_evader: str = "mix"
+    # with recovery_evader = "mix": the weights of envs.EVADER_MIX's kinds (flee, advantage,
+    # straight, random) at each reset of stage 3 (empty: uniform; set to empty where stage 3
+    # has no mix, so `--set recovery_evader=train` is the spec's stage 3). The default's flee-heavy
+    # mix is a departure (docs/method.md 3.3; variants.md)
+    recovery_evader_weights: tuple[float, ...] = (0.7, 0.1, 0.1, 0.1)
     levels: tuple[int, ...] = (0, 1, 2, 3)
     # the obstacle count of each curriculum level of stages 2-3 and the baselines' training
     # (empty: envs.CURRICULUM's 2, 4, 8, 12, the spec; the default [2, 4, 8, 16] trains the
@@ -123,6 +128,14 @@ class MsmarConfig:
         checks.one_of(self, "eval_evader", envs.EVADERS)
         checks.one_of(self, "train_evader", ("eval", *envs.EVADERS, "mix"))
         checks.one_of(self, "recovery_evader", ("train", *envs.EVADERS, "mix"))
+        if self.recovery_evader != "mix":  # the weights are the mix's: without it, none
+            object.__setattr__(self, "recovery_evader_weights", ())
+        w = self.recovery_evader_weights
+        if w and (len(w) != len(envs.EVADER_MIX) or not all(0 <= x <= 1e3 for x in w)
+                  or sum(w) <= 0):  # fmt: skip
+            raise ValueError(f"recovery_evader_weights={checks.show(w)} must be empty or "
+                             f"{len(envs.EVADER_MIX)} weights in [0, 1000] (one per kind of "
+                             f"{', '.join(envs.EVADER_MIX)}) with a positive sum")  # fmt: skip
         checks.one_of(self, "eval_scenario", envs.SCENARIOS)
         checks.one_of(self, "train_scenario", tuple(s for s in envs.SCENARIOS if s != "pursuit"))
         if len(self.eval_pursuit_evaders) > checks.LISTS:
@@ -199,6 +212,7 @@ class MsmarConfig:
         if self.recovery_evader == "train":
             return self.train_env()
         return envs.make(self.train_scenario, evader=self.recovery_evader,
+                         mix_weights=tuple(self.recovery_evader_weights),
                          max_obstacles=self.recovery.ddpg.max_obstacles)  # fmt: skip
 
     def eval_env(self, scenario: str | None = None, evader: str | None = None):

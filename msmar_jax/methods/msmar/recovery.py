@@ -239,7 +239,7 @@ class RecoveryStage(rollout.DDPGStage):
     stream: int = STREAMS["recovery"]
     keys: tuple[str, ...] = (
         "recovery", "recovery_hyper", "switch", "recovery_warmup_chunks", "recovery_demo",
-        "demo_horizon", "recovery_chunks_per_level", "recovery_evader",
+        "demo_horizon", "recovery_chunks_per_level", "recovery_evader", "recovery_evader_weights",
     )  # fmt: skip
     ignores: tuple[str, ...] = ()
     reads: tuple[str, ...] = ("pursuit", "disc")

@@ -1,6 +1,7 @@
 """MSMAR exactly as docs/method.md 3.4 specifies its recovery stage: no behaviour-cloning
 term (recovery.bc_weight = 0), the spec's uniform random warm-up actions (recovery_demo =
-"random"), no closing term and no danger term, on the spec's curriculum (level_obstacles =
+"random"), no closing term and no danger term, stage 3 against the training evader
+(recovery_evader = "train"), on the spec's curriculum (level_obstacles =
 []: envs.CURRICULUM's 2, 4, 8, 12 obstacles), so the effect of the default's departures is
 a row of its own. Stage 1 is MSMAR's and shared with it (same keys, same stage, so also
 the stage-1 departures every method shares: the lead-pursuit warm-up and
@@ -25,6 +26,7 @@ NAME = "msmar_spec"
 OVERLAY = {"recovery": {"bc_weight": 0.0, "closing_weight": 0.0, "danger_weight": 0.0,
                          "capture_bonus": 0.0, "residual": 0.0},
            "recovery_demo": "random", "level_obstacles": [],
+           "recovery_evader": "train",
            "disc": {"encoder": "none"}}  # fmt: skip
 
 
