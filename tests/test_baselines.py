@@ -213,18 +213,22 @@ def test_a_new_key_at_its_neutral_value_keeps_the_committed_trainings():
     # (all on the flat-MLP discriminator, disc.encoder = none, the default before the
     # attention encoder); the attention discriminator's every-slot record and today's
     # default (slot_fraction 0.4) are stored too
-    mlp = "disc.encoder=none"
+    # (every one of them trained stage 3 against flee alone: recovery_evader = "train", the
+    # default until stop 47's flee-heavy mix, which is stored too)
+    mlp, flee = "disc.encoder=none", "recovery_evader=train"
     every = ("disc.slot_fraction=0", "recovery.ddpg.slot_fraction=0")
     swept = store.parent / "sweeps" / "danger_weight" / "results" / "recovery"
     for sets, here, there in ((("recovery.danger_weight=0",), 8, 0), ((), 8, 8),
                               (("recovery.danger_weight=4",), 0, 8)):  # fmt: skip
-        cfg = _cfg(spec, mlp, "disc.fit_steps=4000", *every, *sets)
+        cfg = _cfg(spec, mlp, "disc.fit_steps=4000", flee, *every, *sets)
         ids = [sweep_store.identity(methods.get("msmar"), cfg, s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
         assert sum((swept / f"{i}.msgpack").is_file() for i in ids) == there
-    for sets, here in (((), 8), (every, 8), ((mlp, *every), 8), ((spec, mlp, *every), 8),
-                       (("recovery.ddpg.slot_fraction=0",), 0),
-                       ((spec, mlp, *every, "recovery.danger_weight=0"), 0)):  # fmt: skip
+    for sets, here in (((), 8), ((flee,), 8), ((flee, *every), 8), ((flee, mlp, *every), 8),
+                       ((flee, spec, mlp, *every), 8), ((*every,), 0),
+                       (("recovery_evader_weights=[]",), 0),
+                       ((flee, "recovery.ddpg.slot_fraction=0"), 0),
+                       ((flee, spec, mlp, *every, "recovery.danger_weight=0"), 0)):  # fmt: skip
         ids = [sweep_store.identity(methods.get("msmar"), _cfg(*sets), s, 2) for s in range(8)]
         assert sum((store / "recovery" / f"{i}.msgpack").is_file() for i in ids) == here
 
