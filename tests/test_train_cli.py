@@ -48,6 +48,7 @@ demo_horizon = 2
 eval_episodes = 4
 eval_pursuit_evaders = ["straight"]
 pursuit_bc_weight = 0.0  # the recorded fixtures' stage 1 (the spec's loss); bc: test_learners
+recovery_evader = "train"  # the recorded fixtures' stage 3 (flee alone); the mix: test_evader_mix
 
 [pursuit]
 actor_hidden = [16]
