@@ -227,7 +227,9 @@ def _broadcast(tree, n: int):
 
 @struct.dataclass
 class _Plan:
-    """Look-ahead carry of a batch of candidate plans [K]."""
+    """Look-ahead carry of a batch of candidate plans [K]; the evader's predicted state is
+    the same for every plan (it holds its manoeuvre whatever the pursuer does), so it is
+    carried once."""
 
     pursuer: Aircraft
     evader: Aircraft
@@ -240,17 +242,25 @@ def _plan_step(
     plan: _Plan,
     k: jax.Array,
     first: Control,
-    hold: jax.Array,
+    hold: tuple[int, ...],
+    lead_rows: tuple[int, ...],
     u_e: Control,
     obs: Obstacles | None,
     gains: LeadGains,
 ) -> _Plan:
-    """Look-ahead step k (0-based) of every plan [K]."""
-    u_lead = Control.from_overloads(
-        *jax.vmap(lambda p, e: lead_control(params, p, e, gains))(plan.pursuer, plan.evader)
-    )
-    use_first = k < hold
-    u_p = jax.tree.map(lambda a, b: jnp.where(use_first, a, b), first, u_lead)
+    """Look-ahead step k (0-based) of every plan [K]. The lead policy is computed only for
+    `lead_rows`, the plans that fly it within the horizon (hold < horizon); the others
+    keep their first control (a row's numbers do not depend on the rows beside it)."""
+    u_p = first
+    if lead_rows:
+        rows = jnp.asarray(lead_rows, jnp.int32)
+        pursuers = jax.tree.map(lambda a: a[rows], plan.pursuer)
+        u_lead = Control.from_overloads(
+            *jax.vmap(lambda p: lead_control(params, p, plan.evader, gains))(pursuers)
+        )
+        use_first = k < jnp.asarray([hold[i] for i in lead_rows], jnp.int32)
+        flown = jax.tree.map(lambda a, b: jnp.where(use_first, a[rows], b), first, u_lead)
+        u_p = jax.tree.map(lambda a, b: a.at[rows].set(b), first, flown)
     p = _step_aircraft(cfg, params, plan.pursuer, u_p, params.v_max_pursuer)
     e = _step_aircraft(cfg, params, plan.evader, u_e, params.v_max_evader)
     obs_k = None if obs is None else obs.moved(params.dt * (k + 1))
@@ -263,26 +273,29 @@ def lookahead(
     params: EnvParams,
     gs: core.GameState,
     first: Control,
-    hold: jax.Array,
+    hold: tuple[int, ...],
     horizon: int,
     gains: LeadGains = DEFAULT_GAINS,
 ) -> tuple[jax.Array, jax.Array]:
     """Simulate K candidate plans for `horizon` steps with the true model: plan i flies
-    control `first[i]` for its first `hold[i]` >= 1 steps [K] (int), then the lead
-    policy re-planned on the predicted state. The evader holds its current
-    manoeuvre; obstacles move per their velocity. Returns (max g over the step ends
-    [K], range [m] to the evader at the horizon [K])."""
-    k_plans = hold.shape[0]
+    control `first[i]` for its first `hold[i]` >= 1 steps (Python ints, K of them), then
+    the lead policy re-planned on the predicted state. The evader holds its current
+    manoeuvre (one predicted path for every plan); obstacles move per their velocity.
+    Returns (max g over the step ends [K], range [m] to the evader at the horizon [K])."""
+    hold = tuple(int(h) for h in hold)
+    if min(hold) < 1:
+        raise ValueError(f"lookahead hold={hold!r}: every entry must be >= 1")
+    lead_rows = tuple(i for i, h in enumerate(hold) if h < horizon)
     obs = gs.obstacles if cfg.has_obstacles else None
     plan = _Plan(
-        pursuer=_broadcast(gs.pursuer, k_plans),
-        evader=_broadcast(gs.evader, k_plans),
-        worst_g=jnp.full((k_plans,), -1.0, jnp.float32),
+        pursuer=_broadcast(gs.pursuer, len(hold)),
+        evader=gs.evader,
+        worst_g=jnp.full((len(hold),), -1.0, jnp.float32),
     )
-    u_e = _broadcast(_evader_guess(gs.evader, gs.evader_index), k_plans)
+    u_e = _evader_guess(gs.evader, gs.evader_index)
 
     def body(plan: _Plan, k):
-        return _plan_step(cfg, params, plan, k, first, hold, u_e, obs, gains), None
+        return _plan_step(cfg, params, plan, k, first, hold, lead_rows, u_e, obs, gains), None
 
     plan, _ = jax.lax.scan(body, plan, jnp.arange(horizon))
     p, e = plan.pursuer, plan.evader
@@ -297,13 +310,13 @@ def candidate_controls(
     policy followed (index 0); each library manoeuvre (bank clipped to +-mu_max) held for
     the whole horizon (1..15); each flown for HOLD_STEPS steps and then followed by the
     lead policy. `lead` is the lead action's (n_x, n_z, mu). Returns (first control [K],
-    steps it is held [K] int32, first actions [K, 3])."""
+    steps it is held (K Python ints), first actions [K, 3])."""
     nx, nz, mu = library(params.mu_max)
     holds = (horizon, *HOLD_STEPS)
     n_x = jnp.concatenate([lead[0][None]] + [nx] * len(holds))
     n_z = jnp.concatenate([lead[1][None]] + [nz] * len(holds))
     mu = jnp.concatenate([lead[2][None]] + [mu] * len(holds))
-    hold = jnp.asarray([1] + [h for h in holds for _ in range(N_MANOEUVRES)], jnp.int32)
+    hold = (1,) + tuple(h for h in holds for _ in range(N_MANOEUVRES))
     return Control.from_overloads(n_x, n_z, mu), hold, _to_action(params, n_x, n_z, mu)
 
 

@@ -241,6 +241,47 @@ def test_shield_turns_away_from_a_sphere_ahead(spheres):
     assert np_worst_g(start, [(nx, nz, mu)] * H, [sphere]) <= 0.0
 
 
+def test_lookahead_plans_against_numpy_and_each_plan_alone(spheres):
+    """The shield's look-ahead (H steps, the 31 candidate plans) from a state flying at a
+    sphere: each held library manoeuvre's max g and final range to the evader equal the
+    NumPy integration of that plan and of the evader holding its own manoeuvre (one
+    predicted evader path for every plan); and any plan computed alone, or beside
+    another, gives bitwise its numbers in the full batch (the lead policy is computed
+    only for the plans that fly it, the evader once)."""
+    cfg, params = spheres
+    gs = game(cfg, params, aircraft(0.0, -2500.0, 5000.0, 250.0, 0.05, 0.1),
+              aircraft(300.0, 3000.0, 5200.0, 180.0, 0.0, -0.3))  # fmt: skip
+    sphere = (0.0, 0.0, 5000.0, 500.0)
+    gs = gs.replace(obstacles=one_sphere(gs, *sphere))
+    lead = reference.lead_control(params, gs.pursuer, gs.evader, reference.DEFAULT_GAINS)
+    first, hold, _ = reference.candidate_controls(params, lead, H)
+    run = jax.jit(lambda f, h: reference.lookahead(cfg, params, gs, f, h, H), static_argnums=1)
+    worst, r_end = (np.asarray(a) for a in run(first, hold))
+    assert hold == (1,) + (H,) * N_MANOEUVRES + (1,) * N_MANOEUVRES
+
+    nx, nz, mu = (np.asarray(a, np.float64) for a in library(MU_MAX))
+    enx, enz, emu = (float(np.asarray(a)[int(gs.evader_index)]) for a in library())
+    e_np = state_of(gs.evader)
+    for _ in range(H):
+        e_np = np_step(e_np, (enx, enz, emu), float(params.v_max_evader))
+    for i in range(1, 1 + N_MANOEUVRES):
+        u = (nx[i - 1], nz[i - 1], mu[i - 1])
+        p_np, want = state_of(gs.pursuer), np_worst_g(state_of(gs.pursuer), [u] * H, [sphere])
+        for _ in range(H):
+            p_np = np_step(p_np, u, 400.0)
+        np.testing.assert_allclose(worst[i], want, atol=1e-3, err_msg=f"plan {i}")
+        np.testing.assert_allclose(r_end[i], math.dist(p_np[:3], e_np[:3]), rtol=1e-4)
+    assert np.any(worst > 0.0) and np.any(worst <= 0.0)  # the plans differ in safety
+
+    def rows(idx):
+        sub = jax.tree.map(lambda a: a[jnp.asarray(idx)], first)
+        return (np.asarray(a) for a in run(sub, tuple(hold[i] for i in idx)))
+
+    for idx in ((0,), (3,), (20,), (0, 20), (3, 20, 30)):
+        w, r = rows(idx)
+        assert np.array_equal(w, worst[list(idx)]) and np.array_equal(r, r_end[list(idx)]), idx
+
+
 # ----------------------------------------------------------------- rollout
 
 
